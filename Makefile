@@ -1,0 +1,51 @@
+# opm_control: one command each for the demo and the tests, on a fresh machine.
+#   make demo    set up .venv if needed, then run the demo
+#   make test    set up .venv if needed, then run the test suite
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+OUT := out
+
+# DDS stays on this machine, in a domain of its own per run (see docs/architecture.md).
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= $(shell $(PYTHON) -c 'import os; print(os.getpid() % 100 + 1)')
+export ROS_LOG_DIR ?= $(abspath $(OUT))/ros_log
+export ROS_HOME ?= $(abspath $(OUT))/ros_home
+# The venv is an ament prefix: get_package_share_directory('opm_control') resolves in it.
+export AMENT_PREFIX_PATH := $(abspath $(VENV))$(if $(AMENT_PREFIX_PATH),:$(AMENT_PREFIX_PATH))
+export PYTHONDONTWRITEBYTECODE := 1
+
+SOURCES := setup.py setup.cfg package.xml $(shell find opm_control config launch resource -type f ! -name '*.pyc' 2>/dev/null)
+
+.PHONY: demo test test-unit test-ros venv install lock clean
+demo: install
+	$(BIN)/python -m opm_control.tools.demo
+
+test: install
+	$(BIN)/python -m pytest -q -p no:cacheprovider test
+
+test-unit: install
+	$(BIN)/python -m pytest -q -p no:cacheprovider test -m "not ros"
+
+venv: $(VENV)/.deps
+install: $(VENV)/.installed
+
+$(VENV)/.deps: requirements.txt requirements.lock
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --disable-pip-version-check -q -r requirements.txt -c requirements.lock
+	touch $@
+
+$(VENV)/.installed: $(VENV)/.deps $(SOURCES)
+	$(BIN)/pip install --disable-pip-version-check -q --no-deps --no-build-isolation --force-reinstall .
+	rm -rf build *.egg-info
+	touch $@
+
+# Regenerate requirements.lock from a venv built from requirements.txt alone.
+lock:
+	rm -rf $(OUT)/lockvenv && $(PYTHON) -m venv $(OUT)/lockvenv
+	$(OUT)/lockvenv/bin/pip install -q -r requirements.txt
+	$(OUT)/lockvenv/bin/python .ci/lock.py > requirements.lock
+
+clean:
+	rm -rf $(OUT) build install log *.egg-info

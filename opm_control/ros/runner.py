@@ -1,0 +1,36 @@
+"""Start, spin and stop a node the same way in every executable."""
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+
+
+def run(make_node: Callable[[], Node], args: list[str] | None = None, threads: int = 2) -> int:
+    """rclpy.init, build the node, spin until SIGINT/SIGTERM or shutdown, clean up.
+    Returns the process exit code (non-zero if the node failed to start)."""
+    rclpy.init(args=sys.argv if args is None else args)
+    node = None
+    try:
+        try:
+            node = make_node()
+        except Exception as exc:  # a node that cannot start says why, then exits non-zero
+            rclpy.logging.get_logger("opm_control").fatal(f"cannot start: {exc}")
+            return 1
+        executor = MultiThreadedExecutor(num_threads=threads)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if callable(close):
+                close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0

@@ -1,0 +1,26 @@
+"""Topic, service and node names: the one place they are spelled (docs/architecture.md).
+
+Nodes publish and subscribe with these names; remap them with --ros-args -r as usual.
+"""
+
+# Nodes
+PREFERENCE_NODE = "opm_preference"
+
+# The passenger's preference
+OPM_ACTIVE = "/opm/active"                  # std_msgs/Float64MultiArray, transient_local
+OPM_ACTIVE_PRESET = "/opm/active_preset"    # std_msgs/String, transient_local
+
+# Planning
+REFERENCE_PATH = "/planning/reference_path"     # nav_msgs/Path
+TRAJECTORY = "/planning/trajectory"             # trajectory_msgs/MultiDOFJointTrajectory, latched
+TRAJECTORY_PATH = "/planning/trajectory_path"   # nav_msgs/Path, for RViz
+
+# Control and vehicle
+CONTROL_COMMAND = "/control/command"            # sensor_msgs/JointState
+VEHICLE_TWIST = "/vehicle/twist"                # geometry_msgs/TwistStamped
+VEHICLE_IMU = "/vehicle/imu"                    # sensor_msgs/Imu
+VEHICLE_STEERING = "/vehicle/steering"          # sensor_msgs/JointState
+ODOMETRY = "/localization/odometry"             # nav_msgs/Odometry
+GROUND_TRUTH = "/sim/ground_truth"              # nav_msgs/Odometry
+
+DIAGNOSTICS = "/diagnostics"                    # diagnostic_msgs/DiagnosticArray
