@@ -23,6 +23,8 @@ from ..preference import (PRESET_KEY, Preference, RequestError, StateFileError,
                           default_state_file, expand_request, load_state,
                           resolve_request, save_state)
 from ..ros.convert import opm_to_msg
+from ..ros.params import declare as declare_from_config
+from ..ros.params import defaults
 from ..ros.qos import LATCHED
 from ..ros.runner import run
 
@@ -32,24 +34,23 @@ OWN = set(FIELDS) | {PRESET_KEY}
 class PreferenceNode(Node):
     def __init__(self) -> None:
         super().__init__(topics.PREFERENCE_NODE)
-        ro = ParameterDescriptor(read_only=True)
-        presets_file = self.declare_parameter(
-            "presets_file", "", ParameterDescriptor(
-                read_only=True, description="presets YAML; empty: config/opm_presets.yaml")).value
-        path = Path(presets_file) if presets_file else config_path(PRESETS_FILE)
+        cfg = declare_from_config(self, {
+            "presets_file": "presets YAML; empty: config/opm_presets.yaml",
+            "state_file": "where the last accepted preference is kept; empty: "
+                          "$ROS_HOME/opm_control/preference.yaml",
+            "restore_last": "restore the last accepted preference at start-up",
+            "diagnostics_period": "seconds between /diagnostics messages",
+        }, section=topics.PREFERENCE_NODE, skip={PRESET_KEY})
+        path = Path(cfg["presets_file"]) if cfg["presets_file"] else config_path(PRESETS_FILE)
         self._presets = load_presets(path)
         self._limits = load_limits(path)
-        state_file = self.declare_parameter(
-            "state_file", "", ParameterDescriptor(
-                read_only=True,
-                description="where the last accepted preference is kept; empty: "
-                            "$ROS_HOME/opm_control/preference.yaml")).value
-        self._state_file = Path(state_file) if state_file else default_state_file()
-        restore = self.declare_parameter("restore_last", True, ro).value
-        period = self.declare_parameter("diagnostics_period", 1.0, ro).value
+        self._state_file = (Path(cfg["state_file"]) if cfg["state_file"]
+                            else default_state_file())
+        restore = cfg["restore_last"]
+        period = cfg["diagnostics_period"]
 
         preset_name = self.declare_parameter(
-            PRESET_KEY, "road_test", ParameterDescriptor(
+            PRESET_KEY, defaults(topics.PREFERENCE_NODE)[PRESET_KEY], ParameterDescriptor(
                 description=f"preset name ({', '.join(sorted(self._presets))}) or "
                             f"'{CUSTOM}' to use the five values")).value
         fallback = self._presets.get(preset_name) or next(iter(self._presets.values()))

@@ -1,0 +1,1 @@
+"""Command-line tools: the demo runner (more to come: report, plots)."""
