@@ -1,6 +1,7 @@
 # opm_control: one command each for the demo and the tests, on a fresh machine.
 #   make demo    set up .venv if needed, then run the demo
 #   make test    set up .venv if needed, then run the test suite
+#   make test-vcan   the CAN tests against a real vcan0 (a qemu VM where the host has none)
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -49,3 +50,5 @@ lock:
 
 clean:
 	rm -rf $(OUT) build install log *.egg-info
+
+include Makefile.vcan
