@@ -11,7 +11,7 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-NODES = [("preference", "opm_preference")]
+NODES = [("preference", "opm_preference"), ("planner", "planner")]
 
 
 def generate_launch_description():

@@ -1,0 +1,263 @@
+"""Node `planner`: the minimum-time velocity profile along the route under the active OPM
+(docs/nodes.md#planner; core: opm_control/planning/).
+
+It plans when the first OPM arrives, and replans from the vehicle's current state when the
+passenger changes the OPM or a new reference path arrives. Solves run in a worker thread, so
+the executor keeps serving; a failed solve keeps the last good trajectory and says why on
+/diagnostics.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry, Path as PathMsg
+from rclpy.node import Node
+from rclpy.time import Time
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from .. import topics
+from ..opm import OPM
+from ..paths import config_path
+from ..planning.errors import PlanningError
+from ..planning.projection import project
+from ..planning.route import Route
+from ..planning.velocity import PlannerConfig, Profile, VelocityPlanner
+from ..ros.convert import (opm_from_msg, path_to_xy, profile_to_trajectory,
+                           xy_to_path)
+from ..ros.params import declare as declare_from_config
+from ..ros.qos import LATCHED, STREAM
+from ..ros.runner import run
+
+KMH = 1.0 / 3.6
+
+DESCRIPTIONS = {
+    "route_file": "route CSV (x,y[,speed_limit]); relative names are under config/routes/; "
+                  "empty: wait for /planning/reference_path",
+    "closed": "the route is a closed loop",
+    "end": "'stop' (come to rest at the end) or 'free'",
+    "frame_id": "frame of the route, the trajectory and the path",
+    "v_max_kmh": "vehicle speed cap, km/h, on top of the route's speed limits",
+    "ds": "output resolution, m",
+    "state_timeout": "odometry older than this (s) is not used as the current state",
+    "speed_tolerance": "replan from the measured speed when it differs from the plan by "
+                       "more than this, m/s",
+    "diagnostics_period": "seconds between /diagnostics messages",
+}
+
+
+@dataclass
+class _Plan:
+    profile: Profile
+    route: Route
+    stamp_ns: int       # clock time at which the vehicle is at profile's first point
+
+
+class PlannerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("planner")
+        cfg = declare_from_config(self, DESCRIPTIONS, section="planner")
+        if cfg["end"] not in ("stop", "free"):
+            raise ValueError(f"end: must be 'stop' or 'free', got {cfg['end']!r}")
+        self._cfg = cfg
+        self._planner = VelocityPlanner(PlannerConfig(ds=float(cfg["ds"]),
+                                                      v_max=float(cfg["v_max_kmh"]) * KMH))
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._route: Route | None = None
+        self._route_version = 0
+        self._opm: OPM | None = None
+        self._odom: tuple[int, float, float, float] | None = None  # (stamp ns, x, y, v)
+        self._pending: str | None = None
+        self._plan: _Plan | None = None
+        self._stats = {"plans": 0, "failures": 0, "last_error": "", "status": "waiting"}
+        self._running = True
+
+        self._pub_traj = self.create_publisher(MultiDOFJointTrajectory, topics.TRAJECTORY,
+                                               LATCHED)
+        self._pub_path = self.create_publisher(PathMsg, topics.TRAJECTORY_PATH, LATCHED)
+        self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        self.create_subscription(Float64MultiArray, topics.OPM_ACTIVE, self._on_opm, LATCHED)
+        self.create_subscription(PathMsg, topics.REFERENCE_PATH, self._on_path, LATCHED)
+        self.create_subscription(Odometry, topics.ODOMETRY, self._on_odom, STREAM)
+        self.create_timer(float(cfg["diagnostics_period"]), self._publish_diagnostics)
+
+        if cfg["route_file"]:
+            path = Path(cfg["route_file"])
+            if not path.is_absolute():
+                path = config_path("routes") / path
+            self._set_route(Route.from_csv(path, closed=bool(cfg["closed"])), f"route {path}")
+        self._worker = threading.Thread(target=self._work, name="planner-solve", daemon=True)
+        self._worker.start()
+        self.get_logger().info("waiting for the active OPM on " + topics.OPM_ACTIVE
+                               if self._opm is None else "ready")
+
+    # -- inputs -------------------------------------------------------------------------------
+    def _on_opm(self, msg: Float64MultiArray) -> None:
+        try:
+            opm = opm_from_msg(msg)
+        except ValueError as exc:
+            self._fail(f"ignored an invalid OPM message: {exc}")
+            return
+        with self._lock:
+            if opm == self._opm:
+                return
+            self._opm = opm
+            self._request("new OPM")
+
+    def _on_path(self, msg: PathMsg) -> None:
+        x, y = path_to_xy(msg)
+        try:
+            route = Route.from_polyline(x, y, closed=bool(self._cfg["closed"]))
+        except (PlanningError, ValueError) as exc:
+            self._fail(f"ignored reference path: {exc}")
+            return
+        self._set_route(route, f"reference path of {len(x)} poses")
+
+    def _set_route(self, route: Route, what: str) -> None:
+        with self._lock:
+            self._route = route
+            self._route_version += 1
+            self._request(what)
+        self.get_logger().info(f"{what}: {route.length:.0f} m, smoothed within "
+                               f"{route.max_deviation_m:.3f} m")
+
+    def _on_odom(self, msg: Odometry) -> None:
+        stamp = Time.from_msg(msg.header.stamp).nanoseconds or self.get_clock().now().nanoseconds
+        v = float(np.hypot(msg.twist.twist.linear.x, msg.twist.twist.linear.y))
+        with self._lock:
+            self._odom = (stamp, msg.pose.pose.position.x, msg.pose.pose.position.y, v)
+
+    def _request(self, why: str) -> None:
+        """Ask the worker for a (re)plan; called with the lock held. Requests that arrive
+        during a solve are merged into one replan from the newest inputs."""
+        self._pending = why
+        self._wake.notify()
+
+    # -- the worker -----------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                while self._running and (self._pending is None or self._opm is None
+                                         or self._route is None):
+                    self._wake.wait(0.5)
+                if not self._running:
+                    return
+                why, self._pending = self._pending, None
+                route, opm, odom, prev = self._route, self._opm, self._odom, self._plan
+            now_ns = self.get_clock().now().nanoseconds
+            s0, v0, a0 = self._start_state(route, prev, odom, now_ns)
+            try:
+                # a gentler OPM chosen just before a turn that cannot be driven within it:
+                # the core eases over with the previous OPM and flags started_outside
+                fallback = prev.profile.opm if prev is not None else None
+                profile = self._planner.plan(route, opm, v0=v0, a0=a0, s0=s0,
+                                             end=self._cfg["end"], fallback_opm=fallback)
+            except (PlanningError, ValueError) as exc:
+                self._fail(f"plan failed ({why}); keeping the last trajectory: {exc}")
+                continue
+            plan = _Plan(profile, route, now_ns)
+            with self._lock:
+                self._plan = plan
+                self._stats["plans"] += 1
+                self._stats["status"] = profile.status
+            stamp = Time(nanoseconds=now_ns).to_msg()
+            frame = self._cfg["frame_id"]
+            self._pub_traj.publish(profile_to_trajectory(profile, stamp, frame))
+            self._pub_path.publish(xy_to_path(profile.x, profile.y, profile.heading, stamp,
+                                              frame))
+            note = (f", started outside the OPM ({', '.join(profile.outside_reasons)}); inside "
+                    f"from s={profile.inside_from_s:.0f} m" if profile.started_outside else "")
+            self.get_logger().info(
+                f"planned ({why}) from s={s0:.1f} m v={v0:.2f} m/s a={a0:.2f} m/s^2: "
+                f"{profile.length_m:.0f} m in {profile.travel_time_s:.1f} s, solved in "
+                f"{profile.solve_time_s * 1e3:.0f} ms{note}")
+            self._publish_diagnostics()
+
+    def _start_state(self, route: Route, prev: _Plan | None,
+                     odom: tuple[int, float, float, float] | None,
+                     now_ns: int) -> tuple[float, float, float]:
+        """(s0, v0, a0) to plan from: the vehicle's position on the route if the odometry is
+        fresh, else where the last plan says it is now; speed and acceleration from the last
+        plan at that point (so the new plan joins it without a step), the measured speed if
+        it differs from the plan by more than speed_tolerance; at rest without either."""
+        fresh = odom is not None and (now_ns - odom[0]) * 1e-9 <= self._cfg["state_timeout"]
+        s0 = v0 = a0 = 0.0
+        if fresh:
+            s0, _ = project(route.s, route.x, route.y, odom[1], odom[2], route.closed,
+                            route.length)
+            v0 = odom[3]
+        if prev is not None:
+            p = prev.profile
+            if prev.route is route and fresh:
+                s_prev = s0
+                if route.closed:  # the previous plan's s may run past one lap
+                    while s_prev < p.s[0]:
+                        s_prev += route.length
+            else:
+                elapsed = max(0.0, (now_ns - prev.stamp_ns) * 1e-9)
+                s_prev = float(np.interp(p.t[0] + elapsed, p.t, p.s))
+                if prev.route is route:
+                    s0 = s_prev % route.length if route.closed else s_prev
+            at = p.at(min(max(s_prev, p.s[0]), p.s[-1]))
+            if not fresh or abs(at["v"] - v0) <= self._cfg["speed_tolerance"]:
+                v0 = at["v"]
+            a0 = at["a_x"]
+        if not route.closed:
+            s0 = min(s0, route.length)
+        return s0, max(v0, 0.0), a0
+
+    def _fail(self, message: str) -> None:
+        with self._lock:
+            self._stats["failures"] += 1
+            self._stats["last_error"] = message
+        self.get_logger().error(message)
+        self._publish_diagnostics()
+
+    # -- diagnostics ----------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        with self._lock:
+            stats, plan, opm = dict(self._stats), self._plan, self._opm
+            have_route = self._route is not None
+        status = DiagnosticStatus(name="planner: velocity profile", hardware_id="opm_control")
+        if plan is None:
+            status.level = DiagnosticStatus.ERROR if stats["failures"] else DiagnosticStatus.WARN
+            status.message = ("no plan: " + ("waiting for the OPM" if opm is None else
+                                             "waiting for a route" if not have_route else
+                                             "solving"))
+        elif stats["last_error"]:
+            status.level = DiagnosticStatus.WARN
+            status.message = "last plan failed; keeping the previous trajectory"
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = "planned"
+        kv = {"plans": stats["plans"], "failures": stats["failures"],
+              "last_error": stats["last_error"], "solver_status": stats["status"]}
+        if plan is not None:
+            p = plan.profile
+            kv.update(solve_time_s=f"{p.solve_time_s:.4f}", travel_time_s=f"{p.travel_time_s:.2f}",
+                      length_m=f"{p.length_m:.1f}", nodes=p.nodes, windows=p.windows,
+                      started_outside=p.started_outside)
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in kv.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(msg)
+
+    def close(self) -> None:
+        with self._lock:
+            self._running = False
+            self._wake.notify_all()
+        self._worker.join(timeout=5.0)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(PlannerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

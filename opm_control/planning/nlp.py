@@ -1,0 +1,123 @@
+"""The velocity NLP: a simultaneous, discretised minimum-time problem along the path, built
+with casadi once per size and solved by IPOPT (docs/planner.md, "Formulation").
+
+Nodes k = 0..n at arc lengths s_k (segment lengths h_k, non-uniform). Decision variables:
+speed v_k and longitudinal acceleration a_k at the nodes. Inside a segment a_x is linear in
+s, so v^2 is exactly quadratic in s (d(v^2)/ds = 2 a_x):
+
+    kinematics   v_{k+1}^2 - v_k^2 = h_k (a_k + a_{k+1})                  (equality)
+    a_x          a_min_k <= a_k <= a_max_k                                (bounds)
+    speed, a_y   0 <= v_k <= v_max_k = min(limit, sqrt(a_y / |kappa_k|))  (bounds)
+    mid-segment  v^2(h_k / 2) * w_k <= 1,  w_k = max(|kappa_mid| / a_y, 1 / limit^2)
+    j_x          |a_{k+1} - a_k| / h_k * max v on the segment <= j_x    (j_x = v da_x/ds)
+    j_y          |v_{k+1}^2 kappa_{k+1} - v_k^2 kappa_k| / dt_k <= j_y,
+                 dt_k = 2 h_k / (v_k + v_{k+1})
+    objective    sum_k 2 h_k / (v_k + v_{k+1})                            (travel time)
+
+Everything route-, OPM- and state-dependent enters as parameters (h, kappa, w) or as
+bounds, so one built solver serves every route and preference of that size.
+
+No rclpy; casadi only.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+#: smoothing of max(v_k, v_{k+1}) in the j_x row (m/s)
+SMOOTH_MAX_EPS = 1e-3
+INTERLEAVE = True
+
+
+def _smooth_max(x, y, eps: float = 1e-2):
+    """max(x, y) + at most eps/2, smooth."""
+    d = 0.5 * (x - y)
+    return 0.5 * (x + y) + ca.sqrt(d * d + eps * eps)
+
+
+@dataclass
+class Template:
+    """A built solver for n segments and the index layout of its variables and rows."""
+    n: int
+    solver: ca.Function
+
+    # variable layout: v_0, a_0, v_1, a_1, ... (interleaved: a banded KKT system)
+    def v(self, x: np.ndarray) -> np.ndarray:
+        return x[0::2] if INTERLEAVE else x[: self.n + 1]
+
+    def a(self, x: np.ndarray) -> np.ndarray:
+        return x[1::2] if INTERLEAVE else x[self.n + 1:]
+
+    def pack(self, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        if INTERLEAVE:
+            x = np.empty(2 * (self.n + 1))
+            x[0::2], x[1::2] = v, a
+            return x
+        return np.concatenate([v, a])
+
+    def pack_rows(self, **rows: np.ndarray) -> np.ndarray:
+        """Row vector (lbg/ubg) from per-kind arrays eq, jx, jy, mid (each length n)."""
+        order = ("eq", "jx", "jy", "mid")
+        if INTERLEAVE:
+            return np.column_stack([np.broadcast_to(rows[k], (self.n,)) for k in order]).ravel()
+        return np.concatenate([np.broadcast_to(rows[k], (self.n,)) for k in order])
+
+    @property
+    def n_rows(self) -> int:
+        return 4 * self.n
+
+
+def build(n: int, ipopt_options: dict) -> Template:
+    """Build (casadi SX, expanded) the NLP with n segments."""
+    v = ca.SX.sym("v", n + 1)
+    a = ca.SX.sym("a", n + 1)
+    h = ca.SX.sym("h", n)
+    kap = ca.SX.sym("kappa", n + 1)
+    w = ca.SX.sym("w", n)
+    b = v * v
+    da = a[1:] - a[:-1]
+    eq = b[1:] - b[:-1] - h * (a[:-1] + a[1:])
+    bmid = 0.5 * (b[:-1] + b[1:]) - 0.25 * da * h
+    # j_x = v da/ds is largest where v is: the larger end, or inside if v peaks there
+    bmx = _smooth_max(_smooth_max(b[:-1], b[1:]), bmid)
+    jx = da / h * ca.sqrt(bmx + SMOOTH_MAX_EPS ** 2)
+    # j_y = d(a_y)/dt over each segment, a_y = v^2 kappa, dt = 2 h / (v_k + v_k+1): exactly
+    # what a finite difference of the output measures on one-sample segments
+    ay = b * kap
+    jy = (ay[1:] - ay[:-1]) * (v[:-1] + v[1:]) / (2.0 * h)
+    mid = bmid * w
+    f = ca.sum1(2.0 * h / (v[:-1] + v[1:] + 1e-9))
+    if INTERLEAVE:
+        X = ca.reshape(ca.horzcat(v, a).T, -1, 1)
+        G = ca.reshape(ca.horzcat(eq, jx, jy, mid).T, -1, 1)
+    else:
+        X = ca.vertcat(v, a)
+        G = ca.vertcat(eq, jx, jy, mid)
+    nlp = {"x": X, "p": ca.vertcat(h, kap, w), "f": f, "g": G}
+    opts = {"print_time": False, "error_on_fail": False, "verbose_init": False}
+    opts.update({f"ipopt.{k}": val for k, val in ipopt_options.items()})
+    solver = ca.nlpsol(f"opm_velocity_{n}", "ipopt", nlp, opts)
+    return Template(n=n, solver=solver)
+
+
+class TemplateCache:
+    """Built solvers by size; building takes 30-300 ms, so each size is built once."""
+
+    def __init__(self, ipopt_options: dict):
+        self._options = dict(ipopt_options)
+        self._templates: dict[int, Template] = {}
+        self._lock = threading.Lock()
+
+    def get(self, n: int) -> Template:
+        with self._lock:
+            t = self._templates.get(n)
+            if t is None:
+                t = build(n, self._options)
+                self._templates[n] = t
+            return t
+
+    def sizes(self) -> list[int]:
+        return sorted(self._templates)

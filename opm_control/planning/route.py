@@ -1,0 +1,508 @@
+"""Routes: reading a polyline (CSV), cleaning it, and smoothing it into a drivable,
+curvature-continuous reference within a set distance of the polyline (docs/planner.md,
+"Smoothing").
+
+Smoothing, in short: the cleaned polyline is resampled every ``resample`` m along its length
+and smoothed by a weighted Whittaker-Henderson smoother with a third-difference penalty
+(minimises  sum w_i |q_i - p_i|^2 + lam sum |Delta^3 q_i|^2,  i.e. the change of curvature,
+solved as one sparse linear system for x and y). Where a smoothed point ends up farther than
+``target`` from the polyline its weight is raised (iteratively reweighted) until every point
+is inside; the result is fitted with a quintic spline (C4: curvature and its derivative are
+continuous), resampled at uniform arc length, and the distance to the polyline checked again.
+
+Pure numpy/scipy; no rclpy.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from scipy import sparse
+from scipy.interpolate import make_interp_spline
+from scipy.sparse.linalg import splu
+
+from .check import menger_curvature
+from .errors import PlanningError
+
+#: points closer than this (m) to the previous one are duplicates and dropped
+DUPLICATE_TOL = 0.05
+
+
+# -- reading --------------------------------------------------------------------------------
+def load_route_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """x, y (m) and the optional third column speed_limit (m/s) of a route CSV. Lines starting
+    with '#' and blank lines are ignored; a first line that is not numeric is taken as a
+    header. Raises PlanningError with the line number on bad content."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise PlanningError(f"cannot read route file {path}: {exc.strerror or exc}",
+                            "route") from exc
+    rows: list[list[float]] = []
+    ncol = None
+    first_data = True
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = [p.strip() for p in line.replace(";", ",").split(",")]
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError:
+            if first_data:
+                first_data = False
+                continue  # header line
+            raise PlanningError(f"{path}:{lineno}: not numbers: {line!r}", "route") from None
+        first_data = False
+        if len(vals) not in (2, 3):
+            raise PlanningError(f"{path}:{lineno}: expected 2 or 3 columns (x, y[, speed_limit]), "
+                                f"got {len(vals)}", "route")
+        if ncol is None:
+            ncol = len(vals)
+        elif len(vals) != ncol:
+            raise PlanningError(f"{path}:{lineno}: {len(vals)} columns, earlier lines have {ncol}",
+                                "route")
+        rows.append(vals)
+    if not rows:
+        raise PlanningError(f"{path}: no route points", "route")
+    arr = np.array(rows, dtype=float)
+    lim = arr[:, 2] if arr.shape[1] == 3 else None
+    return arr[:, 0], arr[:, 1], lim
+
+
+# -- cleaning -------------------------------------------------------------------------------
+def clean_polyline(x, y, speed_limit=None, closed: bool = False,
+                   duplicate_tol: float = DUPLICATE_TOL):
+    """Validated float arrays with consecutive duplicates dropped (and, if closed, a last
+    point repeating the first). Raises PlanningError for NaN/inf, too few points, zero
+    length, or bad speed limits."""
+    try:
+        x = np.asarray(x, dtype=float).ravel()
+        y = np.asarray(y, dtype=float).ravel()
+    except (TypeError, ValueError) as exc:
+        raise PlanningError(f"route: x and y must be numbers ({exc})", "route") from None
+    if x.shape != y.shape:
+        raise PlanningError(f"route: x and y differ in length ({len(x)} and {len(y)})", "route")
+    if len(x) < 2:
+        raise PlanningError(f"route: need at least 2 points, got {len(x)}", "route")
+    bad = ~(np.isfinite(x) & np.isfinite(y))
+    if bad.any():
+        raise PlanningError(f"route: point {int(np.flatnonzero(bad)[0])} is not finite "
+                            f"(NaN or inf); {int(bad.sum())} such point(s)", "route")
+    if speed_limit is not None:
+        speed_limit = np.asarray(speed_limit, dtype=float).ravel()
+        if speed_limit.shape != x.shape:
+            raise PlanningError(f"route: speed_limit has {len(speed_limit)} values for "
+                                f"{len(x)} points", "route")
+        badl = ~np.isfinite(speed_limit) | (speed_limit <= 0)
+        if badl.any():
+            i = int(np.flatnonzero(badl)[0])
+            raise PlanningError(f"route: speed_limit at point {i} must be a positive number, "
+                                f"got {speed_limit[i]}", "route")
+    keep = np.ones(len(x), bool)
+    last = 0
+    for i in range(1, len(x)):
+        if math.hypot(x[i] - x[last], y[i] - y[last]) < duplicate_tol:
+            keep[i] = False
+        else:
+            last = i
+    x, y = x[keep], y[keep]
+    if speed_limit is not None:
+        speed_limit = speed_limit[keep]
+    if closed and len(x) > 2 and math.hypot(x[-1] - x[0], y[-1] - y[0]) < duplicate_tol:
+        x, y = x[:-1], y[:-1]
+        if speed_limit is not None:
+            speed_limit = speed_limit[:-1]
+    if len(x) < (3 if closed else 2):
+        raise PlanningError(f"route: {len(x)} distinct point(s) after dropping duplicates; "
+                            f"need at least {3 if closed else 2}", "route")
+    seg = np.hypot(np.diff(x), np.diff(y))
+    length = float(seg.sum()) + (math.hypot(x[0] - x[-1], y[0] - y[-1]) if closed else 0.0)
+    if not length > 1.0:
+        raise PlanningError(f"route: length {length:.3g} m is too short to plan on (zero length?)",
+                            "route")
+    return x, y, speed_limit
+
+
+# -- distance to a polyline -----------------------------------------------------------------
+class _Polyline:
+    """Distance queries to a polyline, restricted to the part within ``reach`` m of arc
+    length of a hint (so a point is measured against the stretch of road it belongs to)."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, closed: bool):
+        if closed:
+            x = np.append(x, x[0])
+            y = np.append(y, y[0])
+        self.x, self.y = x, y
+        self.sig = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+        self.length = float(self.sig[-1])
+        self.closed = closed
+
+    def point_at(self, sig: np.ndarray):
+        """Points at arc lengths sig (wrapped for closed) and the segment index of each."""
+        if self.closed:
+            sig = np.mod(sig, self.length)
+        sig = np.clip(sig, 0.0, self.length)
+        seg = np.clip(np.searchsorted(self.sig, sig, side="right") - 1, 0, len(self.x) - 2)
+        u = (sig - self.sig[seg]) / np.maximum(self.sig[seg + 1] - self.sig[seg], 1e-12)
+        px = self.x[seg] + u * (self.x[seg + 1] - self.x[seg])
+        py = self.y[seg] + u * (self.y[seg + 1] - self.y[seg])
+        return px, py, seg
+
+    def distance(self, qx: np.ndarray, qy: np.ndarray, hint: np.ndarray, reach: float):
+        """min distance from each (qx, qy) to the segments within +-reach m of hint."""
+        nseg = len(self.x) - 1
+        if self.closed:
+            hint = np.mod(hint, self.length)
+        lo = np.searchsorted(self.sig, hint - reach, side="right") - 1
+        hi = np.searchsorted(self.sig, hint + reach, side="left")
+        if not self.closed:
+            lo = np.clip(lo, 0, nseg - 1)
+            hi = np.clip(hi, 0, nseg - 1)
+        width = int(np.max(hi - lo)) + 1
+        best = np.full(len(qx), np.inf)
+        for off in range(width):
+            seg = lo + off
+            valid = seg <= hi
+            if self.closed:
+                seg = np.mod(seg, nseg)
+            else:
+                seg = np.clip(seg, 0, nseg - 1)
+            ax, ay = self.x[seg], self.y[seg]
+            bx, by = self.x[seg + 1], self.y[seg + 1]
+            dx, dy = bx - ax, by - ay
+            ll = dx * dx + dy * dy
+            u = np.clip(((qx - ax) * dx + (qy - ay) * dy) / np.maximum(ll, 1e-18), 0.0, 1.0)
+            d = np.hypot(qx - (ax + u * dx), qy - (ay + u * dy))
+            best = np.where(valid, np.minimum(best, d), best)
+        return best
+
+
+# -- smoothing ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SmoothingOptions:
+    """Options of Route.from_polyline (all lengths in m).
+
+    max_deviation: the bound the reference must keep from the polyline.
+    target: what the reweighting aims for (below max_deviation, to leave room for the spline).
+    resample: spacing of the points the smoother works on.
+    smoothing_length: wavelength (m) below which the smoother removes wiggles (noise, kinks):
+        lam = (smoothing_length / (2 pi resample))^6. None (default): chosen from the noise
+        of the polyline, see noise_length().
+    """
+    max_deviation: float = 0.5
+    target: float = 0.4
+    resample: float = 0.5
+    smoothing_length: float | None = None
+    min_smoothing_length: float = 10.0
+    max_smoothing_length: float = 100.0
+    max_iterations: int = 60
+
+
+def auto_smoothing_length(sigma: float, vertex_spacing: float, opts: "SmoothingOptions") -> float:
+    """Smoothing length for a polyline whose points scatter by ``sigma`` (m) about a smooth
+    curve and whose vertices are ``vertex_spacing`` (m, 90th percentile) apart: 10 m for
+    clean dense data (keeps designed geometry), three vertex spacings for sparse data (so
+    the kinks between vertices go), and 10 m + 600 m per m of scatter for noisy data (0.05 m
+    -> 40 m: curvature noise would otherwise cap the speed through lateral jerk)."""
+    want = max(opts.min_smoothing_length, 3.0 * vertex_spacing,
+               opts.min_smoothing_length + 600.0 * sigma)
+    return float(np.clip(want, opts.min_smoothing_length, opts.max_smoothing_length))
+
+
+def _third_difference(n: int, closed: bool):
+    if closed:
+        rows = np.arange(n)
+        data, cols = [], []
+        for off, c in zip(range(4), (-1.0, 3.0, -3.0, 1.0)):
+            data.append(np.full(n, c))
+            cols.append(np.mod(rows + off - 1, n))
+        return sparse.csr_matrix((np.concatenate(data), (np.tile(rows, 4), np.concatenate(cols))),
+                                 shape=(n, n))
+    m = n - 3
+    rows = np.arange(m)
+    data = np.concatenate([np.full(m, c) for c in (-1.0, 3.0, -3.0, 1.0)])
+    cols = np.concatenate([rows + k for k in range(4)])
+    return sparse.csr_matrix((data, (np.tile(rows, 4), cols)), shape=(m, n))
+
+
+def _whittaker(px, py, w, lam, DtD):
+    A = (sparse.diags(w) + lam * DtD).tocsc()
+    lu = splu(A)
+    return lu.solve(w * px), lu.solve(w * py)
+
+
+def _spread(w: np.ndarray, closed: bool, width: int) -> np.ndarray:
+    """Running maximum over +-width samples (so raised weights cover a neighbourhood)."""
+    if width <= 0:
+        return w
+    pad = np.concatenate([w[-width:], w, w[:width]]) if closed else np.pad(w, width, mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * width + 1)
+    return win.max(axis=1)
+
+
+def smooth_polyline(x, y, closed: bool, opts: SmoothingOptions):
+    """The smoothed points (every opts.resample m along the polyline), their polyline arc
+    lengths, and diagnostics."""
+    poly = _Polyline(x, y, closed)
+    L = poly.length
+    n = max(int(round(L / opts.resample)), 4)
+    sig = np.arange(n) * (L / n) if closed else np.linspace(0.0, L, n + 1)
+    px, py, _ = poly.point_at(sig)
+    npts = len(px)
+    step = L / n
+    D = _third_difference(npts, closed)
+    DtD = (D.T @ D).tocsc()
+    w = np.ones(npts)
+    if not closed:
+        # pin the ends: the route starts and ends where the polyline does
+        w[0] = w[-1] = 1e6
+    sigma = None
+    length_s = opts.smoothing_length
+    if length_s is None:
+        # noise estimate: robust scatter of the points about a light smoothing
+        lam0 = (opts.min_smoothing_length / (2.0 * math.pi * step)) ** 6
+        lx, ly = _whittaker(px, py, w, lam0, DtD)
+        sigma = float(1.4826 * np.median(np.hypot(lx - px, ly - py)))
+        seg = np.hypot(np.diff(poly.x), np.diff(poly.y))
+        length_s = auto_smoothing_length(sigma, float(np.percentile(seg, 90)), opts)
+    lam = (length_s / (2.0 * math.pi * step)) ** 6
+    reach = 3.0 * opts.max_deviation + 2.0
+    spread = max(1, int(round(3.0 / step)))
+    qx, qy = px, py
+    dev = np.zeros(npts)
+    iterations = 0
+    for iterations in range(1, opts.max_iterations + 1):
+        qx, qy = _whittaker(px, py, w, lam, DtD)
+        dev = poly.distance(qx, qy, sig, reach)
+        worst = float(dev.max())
+        if worst <= opts.target:
+            break
+        over = dev > opts.target * 0.98
+        factor = np.where(over, np.maximum((dev / opts.target) ** 2, 1.0) * 3.0, 1.0)
+        w = np.maximum(w, _spread(w * factor, closed, spread))
+    info = {"smoothing_length": length_s, "noise_estimate": sigma, "lambda": lam,
+            "iterations": iterations, "max_point_deviation": float(dev.max()),
+            "reweighted_points": int(np.sum(w > 1.0 + 1e-9))}
+    return qx, qy, sig, info
+
+
+@dataclass(frozen=True, eq=False)
+class Route:
+    """A smoothed reference path sampled every ``spacing`` m of arc length.
+
+    Arrays: s (m, from 0), x, y (m), heading (rad), curvature (1/m, positive left; the Menger
+    curvature of the samples themselves, so it is what anyone recomputes from x, y), and
+    speed_limit (m/s, inf = none). Closed routes do not repeat the first sample; their
+    length includes the closing stretch.
+    """
+    s: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    curvature: np.ndarray
+    speed_limit: np.ndarray
+    closed: bool = False
+    spacing: float = 1.0
+    length: float = 0.0
+    max_deviation_m: float = 0.0
+    source_x: np.ndarray | None = None
+    source_y: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+    _xs: object = None   # splines x(s), y(s) for resampling
+    _ys: object = None
+    _lim_s: np.ndarray | None = None   # speed limit steps: start s of each stretch
+    _lim_v: np.ndarray | None = None
+
+    # -- construction -----------------------------------------------------------------------
+    @classmethod
+    def from_polyline(cls, x: Sequence[float], y: Sequence[float],
+                      speed_limit: Sequence[float] | None = None, closed: bool = False,
+                      spacing: float = 1.0, smoothing: SmoothingOptions | None = None,
+                      **kwargs) -> "Route":
+        """Clean, smooth and resample a polyline. ``speed_limit`` (one value per point, m/s)
+        applies from its point to the next. Extra keyword arguments override fields of
+        SmoothingOptions (e.g. max_deviation=0.3)."""
+        opts = smoothing or SmoothingOptions()
+        if kwargs:
+            unknown = set(kwargs) - set(SmoothingOptions.__dataclass_fields__)
+            if unknown:
+                raise TypeError(f"unknown smoothing option(s): {', '.join(sorted(unknown))}")
+            opts = SmoothingOptions(**{**opts.__dict__, **kwargs})
+        if not (spacing > 0 and math.isfinite(spacing)):
+            raise PlanningError(f"route: spacing must be positive, got {spacing}", "route")
+        if not 0 < opts.target <= opts.max_deviation:
+            raise PlanningError("route: smoothing target must be in (0, max_deviation]", "route")
+        x, y, lim = clean_polyline(x, y, speed_limit, closed)
+        poly = _Polyline(x, y, closed)
+        attempt = opts
+        for _ in range(4):
+            qx, qy, sig, info = smooth_polyline(x, y, closed, attempt)
+            route = cls._from_points(qx, qy, sig, closed, spacing, x, y, lim, poly, info)
+            if route.max_deviation_m <= opts.max_deviation:
+                return route
+            # the spline between smoothed points strayed: aim lower and smooth less
+            attempt = SmoothingOptions(**{**attempt.__dict__,
+                                          "target": attempt.target * 0.7,
+                                          "smoothing_length": info["smoothing_length"] * 0.7})
+        raise PlanningError(f"route: could not keep the smoothed path within "
+                            f"{opts.max_deviation} m of the polyline (best "
+                            f"{route.max_deviation_m:.3f} m)", "route")
+
+    @classmethod
+    def from_csv(cls, path: str | Path, closed: bool = False, **kwargs) -> "Route":
+        x, y, lim = load_route_csv(path)
+        return cls.from_polyline(x, y, speed_limit=lim, closed=closed, **kwargs)
+
+    @classmethod
+    def from_samples(cls, x: Sequence[float], y: Sequence[float],
+                     speed_limit: Sequence[float] | None = None, closed: bool = False,
+                     spacing: float = 1.0) -> "Route":
+        """A route that follows already smooth, dense samples (e.g. generated clothoid
+        geometry) without smoothing: an interpolating quintic spline, resampled."""
+        x, y, lim = clean_polyline(x, y, speed_limit, closed, duplicate_tol=1e-6)
+        poly = _Polyline(x, y, closed)
+        sig = poly.sig[:-1] if closed else poly.sig
+        return cls._from_points(x, y, sig, closed, spacing, x, y, lim, poly,
+                                {"smoothing": "none"})
+
+    @classmethod
+    def _from_points(cls, qx, qy, sig, closed, spacing, src_x, src_y, lim, poly, info):
+        # chord-length parameter of the smoothed points
+        if closed:
+            qxa, qya = np.append(qx, qx[0]), np.append(qy, qy[0])
+            siga = np.append(sig, poly.length)
+        else:
+            qxa, qya, siga = qx, qy, sig
+        u = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(qxa), np.diff(qya)))])
+        bc = "periodic" if closed else None
+        k = 5 if len(u) > 6 else min(3, len(u) - 1)
+        sx = make_interp_spline(u, qxa, k=k, bc_type=bc)
+        sy = make_interp_spline(u, qya, k=k, bc_type=bc)
+        # arc length of the spline on a fine parameter grid
+        uf = np.linspace(0.0, u[-1], max(int(u[-1] / 0.05), 10) + 1)
+        dx, dy = sx(uf, 1), sy(uf, 1)
+        speed = np.hypot(dx, dy)
+        arc = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(uf))])
+        length = float(arc[-1])
+        nseg = max(int(round(length / spacing)), 2)
+        step = length / nseg
+        s = np.arange(nseg if closed else nseg + 1) * step
+        us = np.interp(s, arc, uf)
+        x, y = sx(us), sy(us)
+        # arc-length splines for resampling at any s
+        if closed:
+            sa = np.append(s, length)
+            xs = make_interp_spline(sa, np.append(x, x[0]), k=5, bc_type="periodic")
+            ys = make_interp_spline(sa, np.append(y, y[0]), k=5, bc_type="periodic")
+        else:
+            xs = make_interp_spline(s, x, k=min(5, len(s) - 1))
+            ys = make_interp_spline(s, y, k=min(5, len(s) - 1))
+        heading = np.unwrap(np.arctan2(ys(s, 1), xs(s, 1)))
+        curvature = menger_curvature(x, y, closed=closed)
+        if not closed and len(s) >= 3:
+            # the end samples: one step beyond, on the spline's own extension
+            beyond = np.array([-step, length + step])
+            ext_x, ext_y = xs(beyond), ys(beyond)
+            kk = menger_curvature(np.r_[ext_x[0], x[:2]], np.r_[ext_y[0], y[:2]])
+            curvature[0] = kk[1]
+            kk = menger_curvature(np.r_[x[-2:], ext_x[1]], np.r_[y[-2:], ext_y[1]])
+            curvature[-1] = kk[1]
+        # speed limit: the polyline stretch each sample belongs to (through the smoother's
+        # map from spline parameter to polyline arc length)
+        sig_of_s = np.interp(us, u, siga)
+        if lim is None:
+            lim_s = np.array([0.0])
+            lim_v = np.array([np.inf])
+            speed_limit = np.full(len(s), np.inf)
+        else:
+            lim_v_poly = lim if closed else lim[:-1] if len(lim) > 1 else lim
+            seg = np.clip(np.searchsorted(poly.sig, sig_of_s, side="right") - 1, 0,
+                          len(lim_v_poly) - 1)
+            speed_limit = lim_v_poly[seg]
+            change = np.flatnonzero(np.diff(speed_limit) != 0) + 1
+            lim_s = np.concatenate([[0.0], s[change]])
+            lim_v = np.concatenate([[speed_limit[0]], speed_limit[change]])
+        # deviation from the polyline, densely along the spline
+        sd = np.linspace(0.0, length, max(int(length / 0.25), 4) + 1)
+        ud = np.interp(sd, arc, uf)
+        dev = poly.distance(sx(ud), sy(ud), np.interp(ud, u, siga), 3.0 * 0.5 + 5.0)
+        info = dict(info)
+        info["length_polyline"] = poly.length
+        return cls(s=s, x=x, y=y, heading=heading, curvature=curvature, speed_limit=speed_limit,
+                   closed=closed, spacing=step, length=length, max_deviation_m=float(dev.max()),
+                   source_x=np.asarray(src_x), source_y=np.asarray(src_y), info=info,
+                   _xs=xs, _ys=ys, _lim_s=lim_s, _lim_v=lim_v)
+
+    # -- queries ----------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.s)
+
+    @property
+    def dkappa(self) -> np.ndarray:
+        """d curvature / ds (1/m^2), central differences (wrapped if closed)."""
+        return _dkappa(self.curvature, self.spacing, self.closed)
+
+    def limit_at(self, s: np.ndarray) -> np.ndarray:
+        """Speed limit at arc lengths s (wrapped if closed)."""
+        s = np.asarray(s, dtype=float)
+        if self.closed:
+            s = np.mod(s, self.length)
+        idx = np.clip(np.searchsorted(self._lim_s, s + 1e-9, side="right") - 1, 0,
+                      len(self._lim_v) - 1)
+        return self._lim_v[idx]
+
+    def sample(self, s: np.ndarray) -> dict[str, np.ndarray]:
+        """x, y, heading, curvature and speed_limit at arc lengths s (wrapped if closed; for
+        an open route s must be within [0, length]). Curvature is the Menger curvature of the
+        samples with one extra sample on either side, so it is what anyone recomputes from
+        the returned x, y (away from the ends)."""
+        s = np.asarray(s, dtype=float)
+        if len(s) < 2:
+            raise PlanningError("route: sample needs at least two positions", "route")
+        d0, d1 = s[1] - s[0], s[-1] - s[-2]
+        ext = np.concatenate([[s[0] - d0], s, [s[-1] + d1]])
+        q = np.mod(ext, self.length) if self.closed else ext
+        if self.closed:
+            q = np.where(np.abs(q - self.length) < 1e-9, 0.0, q)
+        x, y = self._xs(q), self._ys(q)
+        k = menger_curvature(x, y)[1:-1]
+        xi, yi = x[1:-1], y[1:-1]
+        heading = np.unwrap(np.arctan2(self._ys(q[1:-1], 1), self._xs(q[1:-1], 1)))
+        return {"s": s, "x": xi, "y": yi, "heading": heading, "curvature": k,
+                "speed_limit": self.limit_at(s)}
+
+    def deviation_from(self, px: np.ndarray, py: np.ndarray, closed: bool | None = None,
+                       step: float = 0.25) -> float:
+        """Max distance from this route (sampled every ``step`` m) to the polyline px, py."""
+        poly = _Polyline(np.asarray(px, float), np.asarray(py, float),
+                         self.closed if closed is None else closed)
+        sd = np.linspace(0.0, self.length, max(int(self.length / step), 4) + 1)
+        if self.closed:
+            sd = sd[:-1]
+        x, y = self._xs(sd), self._ys(sd)
+        d = np.full(len(sd), np.inf)
+        # global (unrestricted) distance, in chunks
+        for i0 in range(0, len(poly.x) - 1, 256):
+            ax, ay = poly.x[i0:i0 + 256][:, None], poly.y[i0:i0 + 256][:, None]
+            bx, by = poly.x[i0 + 1:i0 + 257][:, None], poly.y[i0 + 1:i0 + 257][:, None]
+            m = min(len(ax), len(bx))
+            ax, ay, bx, by = ax[:m], ay[:m], bx[:m], by[:m]
+            dx, dy = bx - ax, by - ay
+            ll = np.maximum(dx * dx + dy * dy, 1e-18)
+            u = np.clip(((x - ax) * dx + (y - ay) * dy) / ll, 0.0, 1.0)
+            dd = np.hypot(x - (ax + u * dx), y - (ay + u * dy)).min(axis=0)
+            d = np.minimum(d, dd)
+        return float(d.max())
+
+
+def _dkappa(k: np.ndarray, step: float, closed: bool) -> np.ndarray:
+    if len(k) < 2:
+        return np.zeros_like(k)
+    if closed:
+        return (np.roll(k, -1) - np.roll(k, 1)) / (2.0 * step)
+    return np.gradient(k, step)

@@ -1,0 +1,807 @@
+"""Minimum-time velocity planning along a route under an OPM (Bae et al. 2019, sec. 3):
+casadi + IPOPT, a simultaneous discretised NLP (see nlp.py and docs/planner.md).
+
+    planner = VelocityPlanner(PlannerConfig())          # reusable; caches built NLPs
+    profile = planner.plan(route, preset("cautious"))   # rest to rest
+    profile = planner.plan(route, opm, v0=8.0, a0=0.4, s0=120.0, end="free")  # replan
+
+No rclpy. One plan() at a time per planner (a lock serialises calls), so a node can run it in
+a worker thread.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ..opm import OPM, OPMError
+from . import check
+from .errors import PlanningError
+from .grid import forward_backward, place_nodes, refine_to
+from .nlp import Template, TemplateCache
+from .route import Route
+
+COLUMNS = ("s", "x", "y", "heading", "curvature", "v", "a_x", "a_y", "j_x", "j_y", "t")
+ENDS = ("stop", "free")
+KMH = 1.0 / 3.6
+_OK_STATUS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Planner settings (SI units). The defaults are what the benchmark measures.
+
+    ds: output resolution (m); also the finest NLP spacing.
+    rest_refine, rest_length: when the plan starts at rest (or stops), its first (last)
+        rest_length m are sampled rest_refine times finer: a jerk-limited start happens
+        within the first metre, which 1 m samples cannot show.
+    v_max: vehicle speed cap (m/s), on top of the route's speed limits; 50 km/h (urban).
+    h_max: longest NLP segment (m), used where nothing changes fast (straights).
+    a_y_span: longest NLP segment (m) where the lateral acceleration can reach its limit.
+    accuracy: relative error allowed when the NLP samples the limits only at its nodes; sets
+        where nodes are needed (grid.place_nodes).
+    margin: the NLP plans against OPM * (1 - margin), so that the limits hold when measured
+        independently from the output at ds.
+    window: most NLP segments in one solve; longer plans are solved in windows of this size
+        that overlap by the stopping distance, each starting exactly at the state the previous
+        one reached there (receding horizon; the time grows linearly with length).
+    sizes: the NLP sizes that are built (each once, then reused with new parameters); a plan
+        smaller than a size is refined to fill it. Empty: build exactly the size needed.
+    ease_samples, ease_jerk: if a plan from a moving state is infeasible (the state sits on
+        the edge of a jerk limit and the new grid samples it differently), it is retried with
+        the jerk limits eased by ease_jerk (relative) over the first ease_samples samples,
+        declared as a transition.
+    jerk_zone_accel: share of the a_x limits assumed in the estimate of where the lateral
+        jerk can reach its limit (those stretches get one-sample NLP segments).
+    max_refinements, refine_trigger: after each solve the output is measured independently;
+        where a limit is exceeded by more than refine_trigger (relative) the grid there is
+        made one sample fine and the window solved again, at most max_refinements times.
+    tol, acceptable_tol, max_iter, linear_solver, mu_strategy: IPOPT options.
+    max_wall_time: IPOPT wall-time limit per window (s).
+    verify: re-measure the profile independently (check.py) and raise PlanningError if a
+        limit is exceeded by more than verify_tolerance_pct.
+    """
+    ds: float = 1.0
+    rest_refine: int = 4
+    rest_length: float = 6.0
+    v_max: float = 50.0 * KMH
+    h_max: float = 32.0
+    a_y_span: float = 4.0
+    accuracy: float = 0.002
+    margin: float = 0.002
+    window: int = 400
+    sizes: tuple[int, ...] = tuple(range(32, 401, 16))
+    overlap_factor: float = 1.3
+    min_overlap: float = 60.0
+    tol: float = 3e-4
+    acceptable_tol: float = 1e-3
+    max_iter: int = 300
+    linear_solver: str = "mumps"
+    mu_strategy: str = "adaptive"
+    max_wall_time: float = 10.0
+    ease_samples: int = 6
+    ease_jerk: float = 0.03
+    jerk_zone_accel: float = 0.25
+    max_refinements: int = 3
+    refine_trigger: float = 0.001
+    verify: bool = True
+    verify_tolerance_pct: float = 1.0
+
+    def validate(self) -> None:
+        for name in ("ds", "v_max", "h_max", "accuracy", "overlap_factor", "tol",
+                     "acceptable_tol", "max_wall_time"):
+            val = getattr(self, name)
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+                raise PlanningError(f"config: {name} must be a positive number, got {val!r}",
+                                    "config")
+        if not 0 <= self.margin < 0.1:
+            raise PlanningError(f"config: margin must be in [0, 0.1), got {self.margin}", "config")
+        if self.window < 16 or (self.sizes and max(self.sizes) > self.window):
+            raise PlanningError("config: window must be >= 16 and >= every size", "config")
+
+    def ipopt_options(self) -> dict:
+        return {"print_level": 0, "sb": "yes", "tol": self.tol,
+                "mu_oracle": "loqo", "min_refinement_steps": 0,
+                "acceptable_tol": self.acceptable_tol, "acceptable_iter": 5,
+                "max_iter": self.max_iter, "linear_solver": self.linear_solver,
+                "mu_strategy": self.mu_strategy, "max_wall_time": self.max_wall_time,
+                # MUMPS without its (costly, here unneeded) row/column scalings
+                "mumps_permuting_scaling": 0, "mumps_scaling": 0}
+
+
+@dataclass(eq=False)
+class Profile:
+    """A planned profile sampled every ~ds m: arrays s (m, route arc length; on a closed route
+    it keeps growing past the length), x, y, heading (rad), curvature (1/m), v (m/s),
+    a_x = dv/dt, a_y = v^2 kappa (m/s^2), j_x, j_y (m/s^3), t (s from the start).
+
+    started_outside: the start state was outside the OPM (``outside_reasons`` says which
+    limits); the profile then returns inside as fast as the jerk limits allow and
+    ``inside_from_s`` is where it is inside for good (s[0] when it started inside)."""
+    s: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    curvature: np.ndarray
+    v: np.ndarray
+    a_x: np.ndarray
+    a_y: np.ndarray
+    j_x: np.ndarray
+    j_y: np.ndarray
+    t: np.ndarray
+    opm: OPM | None = None
+    speed_limit: np.ndarray | None = None
+    solve_time_s: float = 0.0
+    nlp_time_s: float = 0.0
+    build_time_s: float = 0.0
+    started_outside: bool = False
+    outside_reasons: tuple[str, ...] = ()
+    inside_from_s: float = 0.0
+    status: str = ""
+    iterations: int = 0
+    nodes: int = 0
+    windows: int = 0
+    end: str = "stop"
+    v0: float = 0.0
+    a0: float = 0.0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def travel_time_s(self) -> float:
+        return float(self.t[-1] - self.t[0])
+
+    @property
+    def length_m(self) -> float:
+        return float(self.s[-1] - self.s[0])
+
+    def __len__(self) -> int:
+        return len(self.s)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        return {c: getattr(self, c) for c in COLUMNS}
+
+    def to_csv(self, path: str | Path) -> None:
+        """Header s,x,y,heading,curvature,v,a_x,a_y,j_x,j_y,t; one row per sample."""
+        with open(path, "w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f)
+            w.writerow(COLUMNS)
+            cols = [getattr(self, c) for c in COLUMNS]
+            for row in zip(*cols):
+                w.writerow([f"{val:.6f}" for val in row])
+
+    def transition_mask(self) -> np.ndarray:
+        """True for samples after the declared transition (all, if it started inside)."""
+        return self.s >= self.inside_from_s - 1e-9
+
+    def violations(self, opm: OPM | None = None, include_transition: bool = False
+                   ) -> dict[str, float]:
+        """Worst excess over each limit in percent (<= 0: held), measured independently from
+        s, x, y, v, t (check.py); 'speed' is against the speed limit and cap. The declared
+        transition of a plan that started outside is left out unless include_transition."""
+        opm = opm or self.opm
+        if opm is None:
+            raise PlanningError("violations: no OPM given", "opm")
+        mask = None if include_transition or not self.started_outside else self.transition_mask()
+        return check.check_profile(self.s, self.x, self.y, self.v, self.t, opm,
+                                   v_limit=self.speed_limit, a0=self.a0, mask=mask)
+
+    def at(self, s: float) -> dict[str, float]:
+        """Linear interpolation of every column at arc length s."""
+        return {c: float(np.interp(s, self.s, getattr(self, c))) for c in COLUMNS}
+
+
+def _outside(m: dict, opm: OPM, k: float, v: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """Per sample: does a measurement (check.measure) exceed a limit * k? A step value marks
+    the samples at both of its ends."""
+    bad = ((m["a_x"] > opm.a_x_max * k) | (m["a_x"] < opm.a_x_min * k)
+           | (m["a_x_s"] > opm.a_x_max * k) | (m["a_x_s"] < opm.a_x_min * k)
+           | (np.abs(m["a_y"]) > opm.a_y_max * k) | (np.abs(m["j_x"]) > opm.j_x_max * k)
+           | (np.abs(m["j_y"]) > opm.j_y_max * k) | (v > limit * k))
+    step = ((m["a_x_step"] > opm.a_x_max * k) | (m["a_x_step"] < opm.a_x_min * k)
+            | (np.abs(m["j_y_step"]) > opm.j_y_max * k))
+    bad[:-1] |= step
+    bad[1:] |= step
+    jstep = np.abs(m["j_x_step"]) > opm.j_x_max * k
+    bad[:-2] |= jstep
+    bad[1:-1] |= jstep
+    bad[2:] |= jstep
+    return bad
+
+
+# -- the planner --------------------------------------------------------------------------------
+@dataclass
+class _Problem:
+    """Everything about one plan() on the output grid (index i = sample)."""
+    s: np.ndarray
+    geo: dict
+    kappa: np.ndarray
+    dkappa: np.ndarray
+    limit: np.ndarray          # speed limit incl. the cap
+    vmax: np.ndarray           # node speed bound (limit, lateral), relaxed in a transition
+    a_lo: np.ndarray
+    a_hi: np.ndarray
+    jy_bound: np.ndarray       # per-sample |j_y| bound (relaxed in a transition)
+    jx_arr: np.ndarray         # per-sample |j_x| bound
+    ay_arr: np.ndarray         # per-sample |a_y| bound
+    lim: dict                  # planned (margined) limits
+    spacing: float
+    v_safe: np.ndarray         # speed from which the rest can still be driven (window ends)
+    v_env: np.ndarray          # upper bound of the speed (forward-backward)
+    transition_end: int        # sample index where a transition ends (0: none)
+    outside: tuple[str, ...]
+    opm: OPM
+
+
+class VelocityPlanner:
+    """Minimum-time velocity profiles under an OPM. Reusable: the NLPs it builds are kept."""
+
+    def __init__(self, config: PlannerConfig | None = None):
+        self.config = config or PlannerConfig()
+        self.config.validate()
+        self._cache = TemplateCache(self.config.ipopt_options())
+        self._lock = threading.Lock()
+
+    # -- public -------------------------------------------------------------------------------
+    def warm_up(self, sizes: Sequence[int] | None = None) -> float:
+        """Build the NLPs now (seconds taken), so the first plan() is not slower."""
+        t0 = time.perf_counter()
+        for n in sizes or self.config.sizes:
+            self._cache.get(int(n))
+        return time.perf_counter() - t0
+
+    def plan(self, route: Route, opm: OPM, v0: float = 0.0, a0: float = 0.0, s0: float = 0.0,
+             end: str = "stop", length: float | None = None,
+             fallback_opm: OPM | None = None) -> Profile:
+        """The minimum-time profile from arc length s0 (state v0, a0) to the end of the route
+        (open), one lap (closed), or s0 + length. end='stop' comes to rest there; 'free'
+        leaves the final speed free.
+
+        A start state outside ``opm`` is brought inside as fast as the jerk limits allow
+        (``started_outside``, ``inside_from_s``). If the state is inside but the route ahead
+        cannot be driven within ``opm`` from it (e.g. a gentler preference chosen just before
+        a sharp curve), the plan fails, unless ``fallback_opm`` (the preference in force until
+        now) is given: then the more lenient of the two applies for the stopping distance and
+        ``opm`` after it, flagged as started outside ('infeasible_from_state').
+
+        Raises PlanningError for bad input or a failed solve; never returns a profile that
+        the independent check finds outside the limits (config.verify)."""
+        with self._lock:
+            t_start = time.perf_counter()
+            attempts = [(None, False)]
+            if isinstance(v0, (int, float)) and not isinstance(v0, bool) and v0 > 0:
+                # a moving start state may sit on the edge of a jerk limit, and the grid of
+                # the new plan samples that edge a little differently: then allow the state's
+                # own jerks over the first metres (declared as a transition)
+                attempts.append((None, True))
+                if fallback_opm is not None:
+                    if not isinstance(fallback_opm, OPM):
+                        raise PlanningError("fallback_opm must be an OPM", "opm")
+                    try:
+                        fallback_opm.validate()
+                    except OPMError as exc:
+                        raise PlanningError(f"fallback OPM does not validate: {exc}",
+                                            "opm") from exc
+                    attempts.append((fallback_opm, True))
+            for i, (fb, ease) in enumerate(attempts):
+                try:
+                    prof = self._plan(route, opm, v0, a0, s0, end, length, fb, ease)
+                    break
+                except PlanningError as exc:
+                    if exc.reason != "solver" or i == len(attempts) - 1:
+                        raise
+            prof.solve_time_s = time.perf_counter() - t_start
+            return prof
+
+    def _plan(self, route, opm, v0, a0, s0, end, length, fallback, ease=False) -> Profile:
+        built_before = set(self._cache.sizes())
+        prob = self._setup(route, opm, v0, a0, s0, end, length, fallback, ease)
+        nodes_v, nodes_a, nodes, stats = self._solve(prob, float(v0), float(a0), end)
+        prof = self._output(prob, nodes, nodes_v, nodes_a, opm, end, float(v0), float(a0))
+        built = set(self._cache.sizes()) - built_before
+        prof.build_time_s = stats["build_time"] if built else 0.0
+        prof.nlp_time_s = stats["nlp_time"]
+        prof.iterations = stats["iterations"]
+        prof.windows = stats["windows"]
+        prof.nodes = len(nodes)
+        prof.status = stats["status"]
+        prof.info.update({"grid_nodes": len(nodes), "spacing": prob.spacing,
+                          "window_status": stats["window_status"],
+                          "refinements": stats["refinements"],
+                          "solves": stats.get("solves", 0)})
+        if self.config.verify:
+            self._verify(prof, opm)
+        return prof
+
+    # -- setup --------------------------------------------------------------------------------
+    def _setup(self, route, opm, v0, a0, s0, end, length, fallback=None, ease=False
+               ) -> _Problem:
+        cfg = self.config
+        if not isinstance(route, Route):
+            raise PlanningError(f"route must be a Route, got {type(route).__name__}", "route")
+        if not isinstance(opm, OPM):
+            raise PlanningError(f"opm must be an OPM, got {type(opm).__name__}", "opm")
+        try:
+            opm.validate()
+        except OPMError as exc:
+            raise PlanningError(f"OPM does not validate: {exc}", "opm") from exc
+        for name, val in (("v0", v0), ("a0", a0), ("s0", s0)):
+            if isinstance(val, bool) or not isinstance(val, (int, float, np.floating, np.integer)) \
+                    or not math.isfinite(float(val)):
+                raise PlanningError(f"{name} must be a finite number, got {val!r}", "state")
+        v0, a0, s0 = float(v0), float(a0), float(s0)
+        if v0 < 0:
+            raise PlanningError(f"v0 must be >= 0 (no reversing), got {v0:g}", "state")
+        if end not in ENDS:
+            raise PlanningError(f"end must be one of {', '.join(ENDS)}, got {end!r}", "state")
+        if route.closed:
+            s_begin = s0 % route.length
+            span = route.length if length is None else float(length)
+        else:
+            if not 0.0 <= s0 < route.length:
+                raise PlanningError(f"s0 = {s0:g} m is outside the route (0 to "
+                                    f"{route.length:.1f} m)", "state")
+            s_begin = s0
+            span = route.length - s0 if length is None else min(float(length), route.length - s0)
+        if not (math.isfinite(span) and span > 0):
+            raise PlanningError(f"length must be positive, got {length!r}", "state")
+        if span < 2.0 * cfg.ds:
+            raise PlanningError(f"only {span:.2f} m of route left from s0 = {s0:g} m: need at "
+                                f"least {2 * cfg.ds:g} m to plan", "state")
+        nseg = max(int(round(span / cfg.ds)), 2)
+        spacing = span / nseg
+        rel = spacing * np.arange(nseg + 1)
+        # a jerk-limited start from (or stop at) rest happens within the first metre: sample
+        # the first/last rest_length m rest_refine times finer so the profile can show it
+        fine = spacing / cfg.rest_refine
+        L = cfg.rest_length
+        if cfg.rest_refine > 1 and span > 3 * L:
+            nf = int(round(L / fine))
+            if v0 < 0.5:
+                rel = np.concatenate([np.linspace(0.0, L, nf + 1), rel[rel > L + 0.5 * fine]])
+            if end == "stop":
+                rel = np.concatenate([rel[rel < span - L - 0.5 * fine],
+                                      span - L + np.linspace(0.0, L, nf + 1)])
+        s = s_begin + rel
+        geo = route.sample(s)
+        kappa = geo["curvature"].copy()
+        # the last sample has one neighbour: whoever re-measures the curvature there from x, y
+        # can only copy the neighbour's; plan for the larger of the two (the first sample is
+        # the given state, left as it is)
+        if abs(kappa[-2]) > abs(kappa[-1]):
+            kappa[-1] = kappa[-2]
+        dk = np.gradient(kappa, s)
+        m = 1.0 - cfg.margin
+        lim = {"a_hi": opm.a_x_max * m, "a_lo": opm.a_x_min * m, "ay": opm.a_y_max * m,
+               "jx": opm.j_x_max * m, "jy": opm.j_y_max * m}
+        n_s = len(s)
+        limit = np.minimum(geo["speed_limit"], cfg.v_max)
+        a_lo = np.full(n_s, lim["a_lo"])
+        a_hi = np.full(n_s, lim["a_hi"])
+        ay_arr = np.full(n_s, lim["ay"])
+        jx_arr = np.full(n_s, lim["jx"])
+        jy_bound = np.full(n_s, lim["jy"])
+        outside = []
+        transition_end = 0
+        if fallback is not None:
+            # the more lenient of the two preferences for the stopping distance, then opm
+            dec = -min(opm.a_x_min, fallback.a_x_min)
+            reach = v0 * v0 / (2 * dec) + v0 * dec / min(opm.j_x_max, fallback.j_x_max) + 20.0
+            blend = (s - s[0]) <= reach
+            a_lo[blend] = min(opm.a_x_min, fallback.a_x_min) * m
+            a_hi[blend] = max(opm.a_x_max, fallback.a_x_max) * m
+            ay_arr[blend] = max(opm.a_y_max, fallback.a_y_max) * m
+            jx_arr[blend] = max(opm.j_x_max, fallback.j_x_max) * m
+            jy_bound[blend] = max(opm.j_y_max, fallback.j_y_max) * m
+            transition_end = int(np.flatnonzero(blend)[-1])
+            outside.append("infeasible_from_state")
+        vlat = np.sqrt(ay_arr / np.maximum(np.abs(kappa), 1e-12))
+        vmax = np.minimum(limit * m, vlat)
+        # -- the start state against the (unmargined) OPM and the limits
+        jy0 = v0 * (2.0 * a0 * kappa[0] + v0 * v0 * dk[0])
+        if a0 > opm.a_x_max * (1 + 1e-9):
+            outside.append("a_x_max")
+        if a0 < opm.a_x_min * (1 + 1e-9):
+            outside.append("a_x_min")
+        if v0 * v0 * abs(kappa[0]) > opm.a_y_max * (1 + 1e-9):
+            outside.append("a_y_max")
+        if abs(jy0) > opm.j_y_max * (1 + 1e-9):
+            outside.append("j_y_max")
+        if v0 > limit[0] * (1 + 1e-9):
+            outside.append("speed")
+        needs = (v0 > vmax[0] or a0 > a_hi[0] or a0 < a_lo[0] or abs(jy0) > jy_bound[0])
+        if needs:
+            transition_end = max(transition_end, self._transition(
+                s, kappa, dk, vmax, a_lo, a_hi, jy_bound, lim, v0, a0, jy0))
+        if ease:
+            # the state's own jerks over the first metres (it cannot change them at once)
+            k = min(cfg.ease_samples, n_s - 1)
+            f = 1.0 + cfg.ease_jerk
+            jy_bound[: k + 1] = np.maximum(jy_bound[: k + 1],
+                                           np.maximum(abs(jy0) * f, jy_bound[: k + 1] * f))
+            jx_arr[: k + 1] *= f
+            transition_end = max(transition_end, k)
+            outside.append("jerk_edge")
+        v_end = 0.0 if end == "stop" else None
+        v_env = forward_backward(s - s[0], np.maximum(vmax, 0.0), lim["a_hi"], lim["a_lo"],
+                                 v0, v_end)
+        v_env[0] = v0
+        if end == "stop":
+            # can it stop at all? (an upper bound: without jerk limits)
+            need = v0 * v0 / (2.0 * -lim["a_lo"])
+            if need > span * 1.0001 and v0 > 0:
+                raise PlanningError(f"cannot stop within the {span:.1f} m left from "
+                                    f"{v0:.2f} m/s at a_x_min = {opm.a_x_min:g} m/s^2", "state")
+        # speed from which the rest of the route can still be driven with some jerk room
+        v_safe = forward_backward(s - s[0], np.maximum(vmax, 0.0), 1e9, 0.6 * lim["a_lo"],
+                                  None, v_end)
+        return _Problem(s=s, geo=geo, kappa=kappa, dkappa=dk, limit=limit, vmax=vmax,
+                        a_lo=a_lo, a_hi=a_hi, jy_bound=jy_bound, jx_arr=jx_arr, ay_arr=ay_arr,
+                        lim=lim, spacing=spacing,
+                        v_safe=v_safe, v_env=v_env, transition_end=transition_end,
+                        outside=tuple(outside), opm=opm)
+
+    def _transition(self, s, kappa, dk, vmax, a_lo, a_hi, jy_bound, lim, v0, a0, jy0) -> int:
+        """Relax the bounds along the fastest jerk-limited return to the OPM (braking if the
+        speed is too high for the curve or the limit). Simulated in time with 80 % of the
+        jerk limit, so the NLP (which may use all of it) has room. Returns the sample index
+        where the simulated return is inside."""
+        jx = 0.8 * lim["jx"]
+        jyl = 0.9 * lim["jy"]
+        d = s - s[0]
+        dt = 0.01
+        v, a, pos = v0, a0, 0.0
+        v_env = np.full(len(s), np.nan)
+        a_env = np.full(len(s), np.nan)
+        jy_env = np.zeros(len(s))
+        v_env[0], a_env[0], jy_env[0] = v0, a0, jy0
+        i = 0
+        end_i = len(s) - 1
+        steps = 0
+        inside_since = None
+        while i < len(s) - 1 and steps < 400000:
+            steps += 1
+            kk = np.interp(pos, d, kappa)
+            dkk = np.interp(pos, d, dk)
+            vm = np.interp(pos, d, vmax)
+            too_fast = v > vm
+            target = lim["a_lo"] if too_fast else min(max(a, lim["a_lo"]), lim["a_hi"])
+            if too_fast:
+                # do not brake harder than the lateral jerk allows: |v (2 a k + v^2 k')| <= jy
+                if abs(kk) > 1e-9 and v > 0.1:
+                    lo = (-jyl / v - v * v * dkk) / (2 * kk)
+                    hi = (jyl / v - v * v * dkk) / (2 * kk)
+                    a_min_jy = min(lo, hi)
+                    target = max(target, min(a_min_jy, 0.0))
+            jj = 0.0 if abs(a - target) < 1e-9 else (-jx if a > target else jx)
+            step = dt if jj == 0.0 else min(dt, abs(target - a) / jx)
+            step = max(step, 1e-4)
+            ds = v * step + 0.5 * a * step ** 2 + jj * step ** 3 / 6.0
+            v_new = v + a * step + 0.5 * jj * step ** 2
+            if v_new < 0.0:
+                v_new = 0.0
+            pos += max(ds, 0.0)
+            a = a + jj * step
+            v = v_new
+            while i < len(s) - 1 and d[i + 1] <= pos:
+                i += 1
+                v_env[i], a_env[i] = v, a
+                jy_env[i] = v * (2 * a * kappa[i] + v * v * dk[i])
+            inside = (v <= vm * (1 - 1e-3) and lim["a_lo"] - 1e-9 <= a <= lim["a_hi"] + 1e-9
+                      and abs(v * (2 * a * kk + v * v * dkk)) <= lim["jy"])
+            if inside:
+                if inside_since is None:
+                    inside_since = pos
+                if pos - inside_since > 2.0 * (s[1] - s[0]):
+                    end_i = i
+                    break
+            else:
+                inside_since = None
+            if v <= 0.0:
+                end_i = i
+                break
+        end_i = max(end_i, 1)
+        sel = slice(0, end_i + 1)
+        ve = np.where(np.isnan(v_env[sel]), vmax[sel], v_env[sel])
+        ae = np.where(np.isnan(a_env[sel]), a_hi[sel], a_env[sel])
+        slack = 0.02 + 0.01 * ve
+        vmax[sel] = np.maximum(vmax[sel], ve + slack)
+        a_hi[sel] = np.maximum(a_hi[sel], ae + 0.02)
+        ae_lo = np.where(np.isnan(a_env[sel]), a_lo[sel], a_env[sel])
+        a_lo[sel] = np.minimum(a_lo[sel], ae_lo - 0.02)
+        jy_bound[sel] = np.maximum(jy_bound[sel], 1.1 * np.abs(jy_env[sel]) + 0.02)
+        jy_bound[0] = max(jy_bound[0], abs(jy0) * 1.001 + 1e-6)
+        return int(end_i)
+
+    # -- solving ------------------------------------------------------------------------------
+    def _grid(self, prob: _Problem, lo: int, hi: int, force: np.ndarray) -> np.ndarray:
+        """NLP nodes on samples lo..hi (both included), one sample per node where forced."""
+        cfg = self.config
+        lim = prob.lim
+        sel = slice(lo, hi + 1)
+        a_abs = float(max(np.max(prob.a_hi), -np.min(prob.a_lo)))
+        nodes = place_nodes(prob.kappa[sel], prob.dkappa[sel], prob.v_env[sel],
+                            prob.limit[sel], lim["ay"], lim["jy"], a_abs, lim["a_hi"],
+                            prob.spacing, cfg.h_max, cfg.accuracy,
+                            fine_until=max(prob.transition_end - lo, 0),
+                            force=force[sel], a_weight=cfg.jerk_zone_accel,
+                            ay_span=cfg.a_y_span, j_x=lim["jx"], bulge_tol=4 * cfg.margin)
+        return nodes + lo
+
+    def _solve(self, prob: _Problem, v0: float, a0: float, end: str):
+        """Windows over the node grid; each window is checked independently at the output
+        resolution and, where a limit is exceeded, re-gridded finer and solved again."""
+        cfg = self.config
+        lim = prob.lim
+        N = len(prob.s) - 1
+        force = np.zeros(N + 1, bool)
+        nodes = self._grid(prob, 0, N, force)
+        stats = {"nlp_time": 0.0, "build_time": 0.0, "iterations": 0, "windows": 0,
+                 "status": "", "window_status": [], "refinements": 0}
+        sizes = sorted(cfg.sizes)
+        W = cfg.window
+        v_top = float(np.max(prob.vmax))
+        stop_dist = v_top ** 2 / (2 * -lim["a_lo"]) + v_top * (-lim["a_lo"]) / lim["jx"]
+        overlap = cfg.overlap_factor * stop_dist + cfg.min_overlap
+        out_v: list[float] = []
+        out_a: list[float] = []
+        out_nodes: list[int] = []
+        start = 0          # sample where the current window starts (a node)
+        vs, as_ = v0, a0
+        guess = None
+        while True:
+            for attempt in range(cfg.max_refinements + 1):
+                gi = int(np.searchsorted(nodes, start))
+                remaining = len(nodes) - 1 - gi
+                final = remaining <= W
+                if final:
+                    size = next((sz for sz in sizes if sz >= remaining), remaining)
+                    win = refine_to(nodes[gi:], size)
+                else:
+                    win = nodes[gi:gi + W + 1]
+                v, a = self._solve_window(prob, win, vs, as_, end if final else "window",
+                                          stats, guess=guess)
+                if final:
+                    c = len(win) - 1
+                else:
+                    cands = np.flatnonzero(prob.s[win] <= prob.s[win[-1]] - overlap)
+                    c = int(cands[-1]) if len(cands) else 0
+                    c = min(max(c, W // 4), W - 1)
+                bad = self._exceeded(prob, win, v, a, c, final)
+                if not bad.any() or attempt == cfg.max_refinements:
+                    break
+                # refine around the samples that exceeded and solve this window again
+                stats["refinements"] += 1
+                pad = 2
+                idx = np.flatnonzero(bad)
+                for i in idx:
+                    force[max(i - pad, 0):min(i + pad, N) + 1] = True
+                lo, hi = int(win[0]), int(win[-1])
+                sub = self._grid(prob, lo, hi, force)
+                nodes = np.concatenate([nodes[nodes < lo], sub, nodes[nodes > hi]])
+                guess = (win, v, a)
+            stats["windows"] += 1
+            if final:
+                out_nodes.extend(win.tolist())
+                out_v.extend(v.tolist())
+                out_a.extend(a.tolist())
+                break
+            out_nodes.extend(win[:c].tolist())
+            out_v.extend(v[:c].tolist())
+            out_a.extend(a[:c].tolist())
+            vs, as_ = float(v[c]), float(a[c])
+            guess = (win[c:], v[c:], a[c:])
+            start = int(win[c])
+        return (np.array(out_v), np.array(out_a), np.array(out_nodes, dtype=int),
+                self._finish(stats))
+
+    def _exceeded(self, prob: _Problem, win, v, a, c: int, final: bool) -> np.ndarray:
+        """Samples (global mask) of win[0]..win[c] where the output, measured independently
+        (check.measure), exceeds the OPM or the speed limit by more than refine_trigger."""
+        N = len(prob.s) - 1
+        bad = np.zeros(N + 1, bool)
+        lo = int(win[0])
+        hi = int(win[min(c + 1, len(win) - 1)]) if not final else int(win[-1])
+        if hi - lo < 3:
+            return bad
+        seg = self._model(prob, win, v, a, lo, hi)
+        m = check.measure(seg["s"], prob.geo["x"][lo:hi + 1], prob.geo["y"][lo:hi + 1],
+                          seg["v"], seg["t"])
+        opm = prob.opm
+        k = 1.0 + self.config.refine_trigger
+        ex = _outside(m, opm, k, seg["v"], prob.limit[lo:hi + 1])
+        # one-sided differences at a cut are not a measurement: skip cut ends
+        if lo > 0:
+            ex[:2] = False
+        if hi < N:
+            ex[-2:] = False
+        # a declared transition is exempt
+        if prob.transition_end > 0:
+            ex[: max(prob.transition_end - lo + 1, 0)] = False
+        bad[lo:hi + 1] = ex
+        return bad
+
+    @staticmethod
+    def _model(prob: _Problem, nodes, v_n, a_n, lo: int, hi: int) -> dict:
+        """The NLP's profile (a_x linear in s on each segment) at samples lo..hi."""
+        s = prob.s
+        idx = np.arange(lo, hi + 1)
+        k = np.clip(np.searchsorted(nodes, idx, side="right") - 1, 0, len(nodes) - 2)
+        s_k = s[nodes[k]]
+        h = s[nodes[k + 1]] - s_k
+        sig = s[idx] - s_k
+        da = a_n[k + 1] - a_n[k]
+        b = v_n[k] ** 2 + 2 * a_n[k] * sig + da * sig ** 2 / h
+        v = np.sqrt(np.maximum(b, 0.0))
+        a = a_n[k] + da * sig / h
+        at = np.searchsorted(idx, nodes[(nodes >= lo) & (nodes <= hi)])
+        v[at] = v_n[(nodes >= lo) & (nodes <= hi)]
+        a[at] = a_n[(nodes >= lo) & (nodes <= hi)]
+        vs = v[1:] + v[:-1]
+        with np.errstate(divide="ignore"):
+            t = np.concatenate([[0.0], np.cumsum(2.0 * np.diff(s[idx]) / vs)])
+        return {"s": s[idx], "v": v, "a": a, "t": t, "jx": v * da / h}
+
+    @staticmethod
+    def _finish(stats):
+        st = stats["window_status"]
+        stats["status"] = st[0] if len(set(st)) == 1 else ",".join(sorted(set(st)))
+        return stats
+
+    def _solve_window(self, prob: _Problem, win: np.ndarray, v_start: float, a_start: float,
+                      end: str, stats: dict, guess) -> tuple[np.ndarray, np.ndarray]:
+        n = len(win) - 1
+        t0 = time.perf_counter()
+        tpl: Template = self._cache.get(n)
+        stats["build_time"] += time.perf_counter() - t0
+        lim = prob.lim
+        s = prob.s
+        sn = s[win]
+        h = np.diff(sn)
+        kap = prob.kappa[win]
+        # segment midpoints: curvature and the strictest speed limit inside the segment
+        smid = 0.5 * (sn[1:] + sn[:-1])
+        kmid = np.interp(smid, s, prob.kappa)
+        lo_i, hi_i = win[:-1], win[1:]
+        # the speed limit inside a segment (limits change only at nodes; the new value holds
+        # from its node on, so the interior has the limit of the segment's first node)
+        lim_inner = np.minimum(prob.limit[np.minimum(lo_i + 1, hi_i)], prob.limit[lo_i])
+        m = 1 - self.config.margin
+        ay_mid = np.minimum(prob.ay_arr[lo_i], prob.ay_arr[hi_i])
+        vlat_mid = np.sqrt(ay_mid / np.maximum(np.abs(kmid), 1e-12))
+        v_mid_bound = np.minimum(lim_inner * m, vlat_mid)
+        # in a transition the relaxed envelope holds at the midpoint too
+        in_trans_mid = smid <= s[prob.transition_end]
+        v_mid_bound = np.where(in_trans_mid & (prob.transition_end > 0),
+                               np.maximum(v_mid_bound, np.interp(smid, s, prob.vmax)),
+                               v_mid_bound)
+        w = 1.0 / np.maximum(v_mid_bound, 1e-3) ** 2
+        p = np.concatenate([h, kap, w])
+        # node bounds: speed limit as the min over the adjacent segments' interiors
+        vmax_n = prob.vmax[win].copy()
+        left = np.concatenate([[np.inf], lim_inner])
+        right = np.concatenate([lim_inner, [np.inf]])
+        in_trans = (win <= prob.transition_end) & (prob.transition_end > 0)
+        vmax_n = np.where(in_trans, vmax_n, np.minimum(vmax_n, np.minimum(left, right) * m))
+        lv, uv = np.zeros(n + 1), vmax_n
+        la, ua = prob.a_lo[win].copy(), prob.a_hi[win].copy()
+        lv[0] = uv[0] = v_start
+        la[0] = ua[0] = a_start
+        if end == "stop":
+            lv[n] = uv[n] = 0.0
+            la[n] = ua[n] = 0.0
+        elif end == "window":
+            uv[n] = min(uv[n], max(prob.v_safe[win[-1]], 0.0))
+        lbx, ubx = tpl.pack(lv, la), tpl.pack(uv, ua)
+        jyb = np.maximum(prob.jy_bound[win[:-1]], prob.jy_bound[win[1:]])
+        jxb = np.maximum(prob.jx_arr[win[:-1]], prob.jx_arr[win[1:]])
+        lbg = tpl.pack_rows(eq=0.0, jx=-jxb, jy=-jyb, mid=-np.inf)
+        ubg = tpl.pack_rows(eq=0.0, jx=jxb, jy=jyb, mid=1.0)
+        x0 = tpl.pack(*self._guess(prob, win, v_start, a_start, end, guess, (lv, la), (uv, ua)))
+        t0 = time.perf_counter()
+        res = tpl.solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        stats["nlp_time"] += time.perf_counter() - t0
+        st = tpl.solver.stats()
+        status = str(st.get("return_status", "unknown"))
+        stats["iterations"] += int(st.get("iter_count", 0))
+        stats["solves"] = stats.get("solves", 0) + 1
+        stats["window_status"].append(status)
+        x = np.asarray(res["x"]).ravel()
+        if status not in _OK_STATUS or not np.all(np.isfinite(x)):
+            raise PlanningError(f"the velocity NLP failed ({status}) on the window "
+                                f"{s[win[0]]:.0f}-{s[win[-1]]:.0f} m; the limits may be "
+                                f"impossible to meet from this state", "solver")
+        # independent feasibility of the raw solution (IPOPT's own tolerance is scaled)
+        g = np.asarray(res["g"]).ravel()
+        viol = np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0)
+        xv = np.maximum(lbx - x, 0.0) + np.maximum(x - ubx, 0.0)
+        if viol.max() > 1e-3 or xv.max() > 1e-3:
+            raise PlanningError(f"the velocity NLP returned an infeasible point (violation "
+                                f"{max(viol.max(), xv.max()):.2g}) on "
+                                f"{s[win[0]]:.0f}-{s[win[-1]]:.0f} m", "solver")
+        v = np.clip(tpl.v(x), 0.0, None)
+        v[0] = v_start
+        a = tpl.a(x).copy()
+        a[0] = a_start
+        return v, a
+
+    def _guess(self, prob, win, v_start, a_start, end, guess, lower, upper):
+        n = len(win) - 1
+        sn = prob.s[win]
+        vmax_n = upper[0]
+        v_end = 0.0 if end == "stop" else None
+        lim = prob.lim
+        vg = forward_backward(sn - sn[0], np.maximum(vmax_n, 0.0), 0.5 * lim["a_hi"],
+                              0.5 * lim["a_lo"], v_start, v_end)
+        if end == "window":
+            vg = np.minimum(vg, np.maximum(prob.v_safe[win], 0.0))
+        if guess is not None:
+            gi, gv, ga = guess
+            vg_prev = np.interp(sn, prob.s[gi], gv, right=np.nan)
+            use = np.isfinite(vg_prev) & (sn <= prob.s[gi[-1]])
+            vg = np.where(use, vg_prev, vg)
+        vg = np.clip(vg, 0.0, np.maximum(vmax_n, 0.0))
+        vg[1:-1] = np.maximum(vg[1:-1], np.minimum(0.3, 0.5 * vmax_n[1:-1]))
+        vg[0] = v_start
+        b = vg ** 2
+        ag = np.gradient(b, sn) / 2.0 if n >= 2 else np.zeros(n + 1)
+        if guess is not None:
+            ga_i = np.interp(sn, prob.s[gi], ga, right=np.nan)
+            ag = np.where(np.isfinite(ga_i) & (sn <= prob.s[gi[-1]]), ga_i, ag)
+        ag = np.clip(ag, lower[1], upper[1])
+        ag[0] = a_start
+        if end == "stop":
+            vg[-1] = 0.0
+            ag[-1] = 0.0
+        return vg, ag
+
+    # -- output -------------------------------------------------------------------------------
+    def _output(self, prob: _Problem, nodes, v_n, a_n, opm, end, v0, a0) -> Profile:
+        s = prob.s
+        seg = self._model(prob, nodes, v_n, a_n, 0, len(s) - 1)
+        v, a, t, jx = seg["v"], seg["a"], seg["t"], seg["jx"]
+        if np.any(v[1:] + v[:-1] <= 0):
+            raise PlanningError("the plan stands still before its end (zero speed on a step)",
+                                "solver")
+        kap = prob.kappa
+        ay = v * v * kap
+        # lateral jerk as measured: d(a_y)/dt by finite differences over the output
+        jy = np.gradient(ay, t)
+        cols = (s, prob.geo["x"], prob.geo["y"], prob.geo["heading"], kap, v, a, ay, jx, jy, t)
+        if not all(np.all(np.isfinite(c)) for c in cols):
+            raise PlanningError("the plan contains non-finite values", "solver")
+        prof = Profile(s=s.copy(), x=prob.geo["x"].copy(), y=prob.geo["y"].copy(),
+                       heading=prob.geo["heading"].copy(), curvature=kap.copy(), v=v, a_x=a,
+                       a_y=ay, j_x=jx, j_y=jy, t=t, opm=opm, speed_limit=prob.limit.copy(),
+                       started_outside=bool(prob.outside), outside_reasons=prob.outside,
+                       end=end, v0=v0, a0=a0)
+        prof.inside_from_s = float(s[0])
+        if prob.outside or prob.transition_end:
+            prof.inside_from_s = self._inside_from(prof, opm)
+        return prof
+
+    def _inside_from(self, prof: Profile, opm: OPM) -> float:
+        """First s after which the profile, measured independently, stays inside the OPM
+        and the speed limit (to within refine_trigger)."""
+        m = check.measure(prof.s, prof.x, prof.y, prof.v, prof.t)
+        bad = _outside(m, opm, 1 + self.config.refine_trigger, prof.v, prof.speed_limit)
+        if not bad.any():
+            return float(prof.s[0])
+        last = int(np.flatnonzero(bad)[-1])
+        return float(prof.s[min(last + 1, len(prof.s) - 1)])
+
+    def _verify(self, prof: Profile, opm: OPM) -> None:
+        tol = self.config.verify_tolerance_pct
+        viol = prof.violations(opm)
+        bad = {k: v for k, v in viol.items() if k != "t_consistency" and v > tol}
+        if bad:
+            worst = max(bad, key=bad.get)
+            raise PlanningError(f"the planned profile exceeds {worst} by {bad[worst]:.2f} % "
+                                f"when re-measured (tolerance {tol} %); not returning it",
+                                "solver")
+        prof.info["violations_pct"] = viol

@@ -1,0 +1,310 @@
+"""The velocity planner: limits checked independently on several paths and OPMs, replanning
+continuity and the started-outside flag, windowed solving, bad input and failed solves.
+
+Every limit is re-measured from the output s, x, y, v, t with a forward-difference stencil
+written here (curvature from the change of chord heading), besides check.py."""
+import threading
+
+import numpy as np
+import pytest
+
+from opm_control.opm import OPM, preset
+from opm_control.planning import routes
+from opm_control.planning.errors import PlanningError
+from opm_control.planning.route import Route
+from opm_control.planning.velocity import COLUMNS, PlannerConfig, Profile, VelocityPlanner
+from opm_control.paths import config_path
+
+TOL = 0.5  # percent, as in the issue
+
+
+def forward_measure(p: Profile, opm: OPM, start: int = 0) -> dict[str, float]:
+    """Worst excess (percent) over each limit from s, x, y, v, t only, forward differences."""
+    s, x, y, v, t = (np.asarray(c)[start:] for c in (p.s, p.x, p.y, p.v, p.t))
+    ds, dt = np.diff(s), np.diff(t)
+    assert np.all(dt > 0)
+    ax = np.diff(v) / dt
+    hd = np.unwrap(np.arctan2(np.diff(y), np.diff(x)))
+    k = np.zeros(len(s))
+    k[1:-1] = np.diff(hd) / (0.5 * (ds[:-1] + ds[1:]))
+    k[0], k[-1] = k[1], k[-2]
+    ay = v * v * k
+    jx = np.diff(ax) / (0.5 * (dt[:-1] + dt[1:]))
+    jy = np.diff(ay) / dt
+    pct = lambda val, lim: float(100 * (np.max(val) / lim - 1))  # noqa: E731
+    out = {"a_x_max": pct(ax, opm.a_x_max), "a_x_min": pct(-ax, -opm.a_x_min),
+           "a_y_max": pct(np.abs(ay), opm.a_y_max), "j_x_max": pct(np.abs(jx), opm.j_x_max),
+           "j_y_max": pct(np.abs(jy), opm.j_y_max)}
+    if p.speed_limit is not None:
+        out["speed"] = float(100 * np.max(v / np.asarray(p.speed_limit)[start:] - 1))
+    return out
+
+
+def assert_within(p: Profile, opm: OPM, tol=TOL, start=0):
+    fwd = forward_measure(p, opm, start)
+    bad = {k: round(v, 3) for k, v in fwd.items() if v > tol}
+    assert not bad, f"limits exceeded (forward differences): {bad}"
+    chk = p.violations(opm)
+    bad = {k: round(v, 3) for k, v in chk.items() if k != "t_consistency" and v > tol}
+    assert not bad, f"limits exceeded (check.py): {bad}"
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return VelocityPlanner(PlannerConfig())
+
+
+@pytest.fixture(scope="module")
+def urban():
+    return Route.from_csv(config_path("routes/urban_block.csv"), closed=True)
+
+
+@pytest.fixture(scope="module")
+def s_curve():
+    """400 m: straight, left R 40, right R 25, a 30 km/h stretch, straight."""
+    kmh = 1 / 3.6
+    pieces = (routes.straight(80, 50 * kmh) + routes.turn(70, 40, 15, 50 * kmh)
+              + routes.straight(30, 50 * kmh) + routes.turn(-80, 25, 12, 50 * kmh)
+              + routes.straight(60, 30 * kmh) + routes.straight(120, 50 * kmh))
+    g = routes.sample(routes.integrate(pieces), 2.0)
+    return Route.from_polyline(g["x"], g["y"], g["speed_limit"])
+
+
+@pytest.fixture(scope="module")
+def kinked():
+    """An OSM-like polyline with sharp corners (open)."""
+    X = np.array([0, 150, 150, 260, 330], float)
+    Y = np.array([0, 0, 120, 120, 40], float)
+    return Route.from_polyline(X, Y)
+
+
+CUSTOM = OPM(1.2, -1.5, 2.0, 0.8, 1.0)
+
+
+@pytest.mark.parametrize("opm_name", ["cautious", "aggressive", "road_test"])
+def test_urban_block_all_limits(planner, urban, opm_name):
+    opm = preset(opm_name)
+    p = planner.plan(urban, opm)
+    assert_within(p, opm)
+    assert p.v[0] == 0 and p.v[-1] == 0 and p.a_x[0] == 0
+    assert p.length_m == pytest.approx(urban.length, rel=1e-9)
+    # the limits are used, not just respected: it reaches the 50 km/h cap and a_y in turns
+    assert p.v.max() > 0.99 * 50 / 3.6
+    assert np.abs(p.a_y).max() > 0.95 * opm.a_y_max or opm_name == "aggressive"
+    assert not p.started_outside and p.inside_from_s == p.s[0]
+
+
+def test_urban_block_travel_time_is_plausible(planner, urban):
+    """Slower than the jerk-free optimum (a lower bound), faster than a crude plan."""
+    from opm_control.planning.grid import forward_backward
+    opm = preset("cautious")
+    p = planner.plan(urban, opm)
+    vmax = np.minimum(50 / 3.6, np.sqrt(opm.a_y_max / np.maximum(np.abs(p.curvature), 1e-9)))
+    vfb = forward_backward(p.s, vmax, opm.a_x_max, opm.a_x_min, 0.0, 0.0)
+    t_fb = np.sum(2 * np.diff(p.s) / (vfb[1:] + vfb[:-1]))
+    assert t_fb < p.travel_time_s < 1.08 * t_fb
+    # the reference numbers of the issue (157.9 s with all five limits, toppra 151.8 s)
+    assert 150.0 < p.travel_time_s < 162.0
+
+
+@pytest.mark.parametrize("opm", [preset("cautious"), preset("aggressive"), CUSTOM],
+                         ids=["cautious", "aggressive", "custom"])
+def test_s_curve_with_speed_limit_change(planner, s_curve, opm):
+    p = planner.plan(s_curve, opm)
+    assert_within(p, opm)
+    zone = p.speed_limit < 10
+    assert zone.any() and np.all(p.v[zone] <= p.speed_limit[zone] * 1.005)
+
+
+def test_kinked_polyline_slows_for_the_corners(planner, kinked):
+    opm = preset("road_test")
+    p = planner.plan(kinked, opm)
+    assert_within(p, opm)
+    corner = np.argmin(np.hypot(p.x - 150, p.y - 0))
+    assert p.v[corner] < 3.0  # a 0.5 m corridor around a 90 deg kink is a tight turn
+
+
+def test_free_end_and_partial_length(planner, s_curve):
+    opm = preset("cautious")
+    p = planner.plan(s_curve, opm, end="free")
+    assert p.v[-1] > 5.0
+    assert_within(p, opm)
+    q = planner.plan(s_curve, opm, s0=50.0, length=150.0, v0=5.0, end="free")
+    assert q.s[0] == pytest.approx(50.0) and q.length_m == pytest.approx(150.0)
+
+
+def test_rural_route_windowed(planner):
+    r = Route.from_csv(config_path("routes/rural_curvy.csv"))
+    opm = preset("road_test")
+    p = VelocityPlanner(PlannerConfig(v_max=100 / 3.6)).plan(r, opm)
+    assert p.windows > 1
+    assert_within(p, opm)
+
+
+def test_window_hand_over_is_exact_and_near_optimal(s_curve):
+    opm = preset("cautious")
+    small = VelocityPlanner(PlannerConfig(window=48, sizes=(32, 48), min_overlap=40.0))
+    p = small.plan(s_curve, opm)
+    assert p.windows >= 3
+    assert_within(p, opm)
+    full = VelocityPlanner(PlannerConfig()).plan(s_curve, opm)
+    assert full.windows == 1
+    assert p.travel_time_s == pytest.approx(full.travel_time_s, rel=0.005)
+
+
+# -- replanning ---------------------------------------------------------------------------------
+def _state(p: Profile, s0: float) -> tuple[float, float]:
+    st = p.at(s0)
+    return st["v"], st["a_x"]
+
+
+def test_replan_mid_route_starts_exactly_at_the_state(planner, urban):
+    old = planner.plan(urban, preset("aggressive"))
+    # accelerating out of the first turn, on the straight
+    i = int(np.flatnonzero((old.a_x > 0.8) & (np.abs(old.curvature) < 1e-3) & (old.s > 200))[0])
+    s0 = float(old.s[i]) + 0.4      # between samples of the old plan
+    v0, a0 = _state(old, s0)
+    assert v0 > 5 and a0 > 0.5
+    new_opm = preset("road_test")
+    p = planner.plan(urban, new_opm, v0=v0, a0=a0, s0=s0, end="free", length=500.0)
+    assert p.s[0] == pytest.approx(s0)
+    assert p.v[0] == v0 and p.a_x[0] == a0
+    # no acceleration step: the first step's mean acceleration is reached within the jerk
+    # limit, and no jerk spike anywhere
+    dt0 = p.t[1] - p.t[0]
+    a_first = (p.v[1] - p.v[0]) / dt0
+    assert abs(a_first - a0) <= new_opm.j_x_max * dt0 * 0.5 * 1.01 + 1e-9
+    m = p.violations(new_opm, include_transition=True)
+    assert m["j_x_max"] <= TOL
+    assert_within(p, new_opm, start=int(np.searchsorted(p.s, p.inside_from_s)))
+
+
+def test_slower_style_chosen_in_a_curve(planner, urban):
+    """Aggressive speed in the R 15 m turn, then cautious: outside the new OPM at once."""
+    old = planner.plan(urban, preset("aggressive"))
+    k = np.abs(old.curvature)
+    i = int(np.flatnonzero((k > 0.06) & (old.s < 400))[0])   # entering the arc
+    s0 = float(old.s[i])
+    v0, a0 = _state(old, s0)
+    new = preset("cautious")
+    assert v0 * v0 * k[i] > new.a_y_max * 1.5
+    p = planner.plan(urban, new, v0=v0, a0=a0, s0=s0, end="free", length=300.0)
+    assert p.started_outside and "a_y_max" in p.outside_reasons
+    assert p.v[0] == v0 and p.a_x[0] == a0
+    assert s0 < p.inside_from_s < s0 + 40.0
+    # it brakes from the start, jerk-limited (no step, no spike), and then stays inside
+    m = p.violations(new, include_transition=True)
+    assert m["j_x_max"] <= TOL and m["a_y_max"] > 50     # the transition is outside a_y
+    after = int(np.searchsorted(p.s, p.inside_from_s))
+    assert_within(p, new, start=after)
+    # the acceleration falls at once (it was positive), at the jerk limit
+    assert np.all(np.diff(p.a_x[:5]) < 0)
+
+
+def test_started_inside_is_not_flagged(planner, urban):
+    p = planner.plan(urban, preset("cautious"), v0=8.0, a0=0.0, s0=650.0, end="free",
+                     length=200.0)
+    assert not p.started_outside and p.outside_reasons == ()
+    assert_within(p, preset("cautious"))
+
+
+def test_acceleration_above_the_new_limit(planner, s_curve):
+    new = preset("cautious")
+    p = planner.plan(s_curve, new, v0=6.0, a0=1.8, s0=10.0, end="free", length=200.0)
+    assert p.started_outside and "a_x_max" in p.outside_reasons
+    assert p.a_x[0] == 1.8
+    m = p.violations(new, include_transition=True)
+    assert m["j_x_max"] <= TOL                      # comes down at the jerk limit
+    # ... as fast as it allows: 1.8 -> 0.9 at 0.6 m/s^3 takes 1.5 s
+    t_in = np.interp(p.inside_from_s, p.s, p.t)
+    assert t_in < 1.5 / 0.8 + 0.5
+    assert_within(p, new, start=int(np.searchsorted(p.s, p.inside_from_s)))
+
+
+def test_infeasible_future_fails_or_uses_the_fallback(planner, urban):
+    """13.9 m/s 90 m before the R 15 m turn cannot be made at cautious limits."""
+    old = planner.plan(urban, preset("aggressive"))
+    v0, a0 = _state(old, 100.0)
+    with pytest.raises(PlanningError) as err:
+        planner.plan(urban, preset("cautious"), v0=v0, a0=a0, s0=100.0, end="free",
+                     length=300.0)
+    assert err.value.reason == "solver"
+    p = planner.plan(urban, preset("cautious"), v0=v0, a0=a0, s0=100.0, end="free",
+                     length=300.0, fallback_opm=preset("aggressive"))
+    assert p.started_outside and "infeasible_from_state" in p.outside_reasons
+    assert p.v[0] == v0
+    assert_within(p, preset("cautious"), start=int(np.searchsorted(p.s, p.inside_from_s)))
+    assert_within(p, preset("aggressive"))
+
+
+# -- bad input and failures ---------------------------------------------------------------------
+@pytest.mark.parametrize("kwargs, words", [
+    ({"v0": float("nan")}, "v0 must be a finite"),
+    ({"v0": -1.0}, "v0 must be >= 0"),
+    ({"a0": float("inf")}, "a0 must be a finite"),
+    ({"s0": 1e6}, "outside the route"),
+    ({"s0": 399.5}, "left"),
+    ({"end": "park"}, "end must be one of"),
+    ({"v0": 13.0, "s0": 380.0}, "cannot stop"),
+])
+def test_bad_state(planner, s_curve, kwargs, words):
+    with pytest.raises(PlanningError, match=words):
+        planner.plan(s_curve, preset("cautious"), **kwargs)
+
+
+def test_bad_opm_and_route(planner, s_curve):
+    with pytest.raises(PlanningError, match="OPM does not validate") as e:
+        planner.plan(s_curve, OPM(1.0, 0.5, 1.0, 0.5, 0.5))   # a_x_min must be negative
+    assert e.value.reason == "opm"
+    with pytest.raises(PlanningError, match="OPM does not validate"):
+        planner.plan(s_curve, OPM(1.0, -1.0, float("nan"), 0.5, 0.5))
+    with pytest.raises(PlanningError, match="must be an OPM"):
+        planner.plan(s_curve, (1, -1, 1, 0.5, 0.5))
+    with pytest.raises(PlanningError, match="must be a Route"):
+        planner.plan([(0, 0), (1, 1)], preset("cautious"))
+
+
+def test_failed_solve_raises_not_garbage(s_curve):
+    bad = VelocityPlanner(PlannerConfig(max_iter=2))
+    with pytest.raises(PlanningError) as e:
+        bad.plan(s_curve, preset("cautious"))
+    assert e.value.reason == "solver" and "failed" in str(e.value)
+
+
+def test_bad_config():
+    with pytest.raises(PlanningError, match="config"):
+        VelocityPlanner(PlannerConfig(ds=0.0))
+    with pytest.raises(PlanningError, match="config"):
+        VelocityPlanner(PlannerConfig(margin=0.5))
+
+
+# -- API details --------------------------------------------------------------------------------
+def test_profile_csv_and_columns(planner, s_curve, tmp_path):
+    p = planner.plan(s_curve, preset("cautious"))
+    path = tmp_path / "plan.csv"
+    p.to_csv(path)
+    lines = path.read_text().splitlines()
+    assert lines[0] == ",".join(COLUMNS) == "s,x,y,heading,curvature,v,a_x,a_y,j_x,j_y,t"
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    assert data.shape == (len(p), 11)
+    assert np.allclose(data[:, 5], p.v, atol=1e-6)
+    assert np.all(np.diff(data[:, 10]) > 0)
+    assert p.solve_time_s > 0 and p.status == "Solve_Succeeded"
+
+
+def test_deterministic_and_thread_safe(planner, s_curve):
+    opm = preset("road_test")
+    ref = planner.plan(s_curve, opm)
+    out = []
+
+    def work():
+        out.append(planner.plan(s_curve, opm))
+
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert len(out) == 2
+    for p in out:
+        assert np.allclose(p.v, ref.v, atol=1e-6)
