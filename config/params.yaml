@@ -33,3 +33,75 @@ planner:
     # Replan from the measured speed when it differs from the plan by more than this (m/s).
     speed_tolerance: 1.0
     diagnostics_period: 1.0
+
+can_bridge:
+  ros__parameters:
+    # python-can bus: interface and channel (socketcan vcan0 for the simulation, can0 on the
+    # car; udp_multicast with a multicast group address as channel in the tests).
+    interface: socketcan
+    channel: vcan0
+    # bit/s; 0 leaves it to the interface (socketcan: set with `ip link`).
+    bitrate: 0
+    # When the bus goes away: first retry after reconnect_min_s, doubling up to
+    # reconnect_max_s (s).
+    reconnect_min_s: 0.1
+    reconnect_max_s: 2.0
+    # Empty: config/can.yaml (DBC, rates, timeouts, safety limits).
+    can_yaml: ""
+    # Empty: config/vehicle.yaml. The safety layer's pedal map comes from it: on a real car
+    # it must describe that car.
+    vehicle_yaml: ""
+    # Engage by itself once, when a command is fresh and the feedback has been healthy for 1 s
+    # (tests, demo). After any disengagement or controlled stop only ~/engage engages again.
+    auto_engage: false
+    # OPM preset the safety layer uses until /opm/active arrives.
+    initial_preset: road_test
+    # frame_id of /vehicle/twist and /vehicle/imu.
+    base_frame: base_link
+    # Seconds of 100 Hz ticks over which the send jitter is reported.
+    jitter_window_s: 10.0
+    # Seconds between /diagnostics messages (a state change publishes at once too).
+    diagnostics_period: 1.0
+
+mock_vehicle:
+  ros__parameters:
+    # python-can bus, as can_bridge's.
+    interface: socketcan
+    channel: vcan0
+    bitrate: 0
+    reconnect_min_s: 0.1
+    reconnect_max_s: 2.0
+    # Empty: config/can.yaml and config/vehicle.yaml.
+    can_yaml: ""
+    vehicle_yaml: ""
+    # Initial pose in world_frame (m, m, rad) and speed (m/s) so a drive can start on a route.
+    initial_x: 0.0
+    initial_y: 0.0
+    initial_yaw: 0.0
+    initial_speed: 0.0
+    # Drive /clock from the simulation (start at 0 s); the other nodes follow it with
+    # use_sim_time:=true. real_time_factor: simulated seconds per wall-clock second.
+    publish_clock: false
+    real_time_factor: 1.0
+    # Rate of /clock (Hz of simulated time; the bridge's 100 Hz ticks follow it).
+    clock_rate_hz: 100.0
+    # Rate of /sim/ground_truth, /sim/ground_truth_accel and /sim/ground_truth_jerk (Hz of
+    # simulated time; at most the model rate, 200 Hz).
+    ground_truth_rate_hz: 100.0
+    world_frame: map
+    base_frame: base_link
+    # Sensor noise: a factor on every noise of config/vehicle.yaml (0: exact readings), and
+    # the sensors' seed (-1: the seed of vehicle.yaml).
+    sensor_noise_scale: 1.0
+    sensor_seed: -1
+    # Fault injection, writable at run time (ros2 param set /mock_vehicle mdps_fault true):
+    mdps_fault: false           # MDPS reports a fault and stops following
+    brake_fault: false          # brake reports a fault and stops following
+    frame_loss: 0.0             # probability that a feedback frame is not sent
+    counter_errors: 0.0         # probability that a feedback frame carries a wrong counter
+    imu_noise_scale: 1.0        # factor on the IMU noise on top of sensor_noise_scale
+    driver_torque: 0.0          # Nm on the column (simulated driver, + left)
+    driver_brake_pedal: 0.0     # 0..1
+    driver_accel_pedal: 0.0     # 0..1
+    # Seconds between /diagnostics messages.
+    diagnostics_period: 1.0

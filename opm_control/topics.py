@@ -24,3 +24,12 @@ ODOMETRY = "/localization/odometry"             # nav_msgs/Odometry
 GROUND_TRUTH = "/sim/ground_truth"              # nav_msgs/Odometry
 
 DIAGNOSTICS = "/diagnostics"                    # diagnostic_msgs/DiagnosticArray
+
+# CAN bridge and mock vehicle (docs/nodes.md#can_bridge, #mock_vehicle)
+CAN_BRIDGE_NODE = "can_bridge"
+MOCK_VEHICLE_NODE = "mock_vehicle"
+ENGAGE = "~/engage"                             # std_srvs/Trigger, on can_bridge
+DISENGAGE = "~/disengage"                       # std_srvs/Trigger, on can_bridge
+GROUND_TRUTH_ACCEL = "/sim/ground_truth_accel"  # geometry_msgs/AccelStamped: a_x, a_y (m/s^2)
+GROUND_TRUTH_JERK = "/sim/ground_truth_jerk"    # geometry_msgs/AccelStamped: j_x, j_y (m/s^3)
+CLOCK = "/clock"                                # rosgraph_msgs/Clock (mock_vehicle publish_clock)

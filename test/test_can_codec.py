@@ -186,8 +186,11 @@ ALL_IDS = [CODEC.frame_id(k) for k in COMMAND_KINDS + FEEDBACK_KINDS]
 def test_random_frames_never_raise(aid, data, ext):
     got = CODEC.decode(aid, data, 1.0, ext)
     assert isinstance(got, (Decoded, DecodeError))
-    if isinstance(got, Decoded):       # a random frame that passes must be fully consistent
-        assert CODEC.encode(got.record, got.counter).data == data
+    if isinstance(got, Decoded):
+        # a random frame that passes its checks must mean what it says: re-encoding its record
+        # gives a frame that decodes to the same record (unused bits may differ)
+        again = CODEC.decode(aid, CODEC.encode(got.record, got.counter).data, 1.0, ext)
+        assert isinstance(again, Decoded) and again.record == got.record
 
 
 @given(kind=st.sampled_from(COMMAND_KINDS + FEEDBACK_KINDS), cut=st.integers(0, 7))

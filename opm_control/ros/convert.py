@@ -124,3 +124,160 @@ def path_to_xy(msg: Path) -> tuple[np.ndarray, np.ndarray]:
     x = np.array([p.pose.position.x for p in msg.poses], dtype=float)
     y = np.array([p.pose.position.y for p in msg.poses], dtype=float)
     return x, y
+
+
+# -- vehicle: commands, CAN feedback, odometry, ground truth ---------------------------------
+# (the can_bridge and mock_vehicle nodes; docs/nodes.md#can_bridge, #mock_vehicle)
+from builtin_interfaces.msg import Time  # noqa: E402
+from geometry_msgs.msg import AccelStamped, TwistStamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from sensor_msgs.msg import Imu, JointState  # noqa: E402
+
+from ..can.records import ImuFeedback, MdpsStatus, SteeringAngle  # noqa: E402
+from ..can.safety import ControlCommand  # noqa: E402
+
+#: Joint names of /control/command, values in ``position``: road-wheel angle (rad, + left),
+#: throttle and brake (0..1); optionally the acceleration the controller expects (m/s^2).
+COMMAND_JOINTS = ("steering_angle", "throttle", "brake")
+COMMAND_ACCEL = "accel"
+#: The one joint of /vehicle/steering: position road-wheel angle (rad), velocity its rate
+#: (rad/s, magnitude: the SAS sends no sign), effort the driver's column torque (Nm).
+STEERING_JOINT = "steering_angle"
+#: Covariance of a value that is not measured (REP 145 uses -1 for orientation only).
+UNKNOWN_VARIANCE = 1e6
+
+
+def time_msg(seconds: float) -> Time:
+    sec = math.floor(seconds)
+    return Time(sec=int(sec), nanosec=min(int(round((seconds - sec) * 1e9)), 999_999_999))
+
+
+def time_from_msg(stamp: Time) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def command_to_msg(steering_angle: float, throttle: float, brake: float,
+                   accel: float | None = None, stamp: Time | None = None) -> JointState:
+    msg = JointState()
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.name = list(COMMAND_JOINTS) + ([COMMAND_ACCEL] if accel is not None else [])
+    msg.position = [float(steering_angle), float(throttle), float(brake)] + (
+        [float(accel)] if accel is not None else [])
+    return msg
+
+
+def command_from_msg(msg: JointState, timestamp: float) -> ControlCommand:
+    """The controller's command; ``timestamp`` is when it was received (the bridge's clock).
+    Raises ValueError if a joint is missing or names and positions differ in length;
+    non-finite values pass through (the safety layer ignores such a command)."""
+    names, values = list(msg.name), list(msg.position)
+    if len(names) != len(values):
+        raise ValueError(f"command: {len(names)} names but {len(values)} positions")
+    by_name = dict(zip(names, values))
+    missing = [n for n in COMMAND_JOINTS if n not in by_name]
+    if missing:
+        raise ValueError(f"command: missing joints {missing} (need {list(COMMAND_JOINTS)}, "
+                         f"optional {COMMAND_ACCEL!r})")
+    accel = by_name.get(COMMAND_ACCEL)
+    return ControlCommand(float(by_name["steering_angle"]), float(by_name["throttle"]),
+                          float(by_name["brake"]), float(timestamp),
+                          None if accel is None else float(accel))
+
+
+def twist_msg(speed: float, yaw_rate: float, stamp: Time, frame_id: str) -> TwistStamped:
+    """/vehicle/twist: speed from the wheel speeds (m/s, body x), yaw rate from the ESC."""
+    msg = TwistStamped()
+    msg.header.stamp, msg.header.frame_id = stamp, frame_id
+    msg.twist.linear.x = float(speed)
+    msg.twist.angular.z = float(yaw_rate)
+    return msg
+
+
+def imu_msg(imu: ImuFeedback, stamp: Time, frame_id: str, accel_std: float = 0.0,
+            yaw_rate_std: float = 0.0) -> Imu:
+    """/vehicle/imu from ESP12: linear_acceleration x, y (body, m/s^2), angular_velocity z
+    (rad/s). Orientation is not measured (covariance[0] = -1); nor are a_z and the roll and
+    pitch rates (0 with UNKNOWN_VARIANCE). An invalid signal gets UNKNOWN_VARIANCE too."""
+    msg = Imu()
+    msg.header.stamp, msg.header.frame_id = stamp, frame_id
+    msg.orientation_covariance[0] = -1.0
+    msg.linear_acceleration.x = float(imu.a_x)
+    msg.linear_acceleration.y = float(imu.a_y)
+    msg.angular_velocity.z = float(imu.yaw_rate)
+    a_var, r_var = accel_std ** 2, yaw_rate_std ** 2
+    msg.linear_acceleration_covariance[0] = a_var if imu.a_x_valid else UNKNOWN_VARIANCE
+    msg.linear_acceleration_covariance[4] = a_var if imu.a_y_valid else UNKNOWN_VARIANCE
+    msg.linear_acceleration_covariance[8] = UNKNOWN_VARIANCE
+    msg.angular_velocity_covariance[0] = UNKNOWN_VARIANCE
+    msg.angular_velocity_covariance[4] = UNKNOWN_VARIANCE
+    msg.angular_velocity_covariance[8] = r_var if imu.yaw_rate_valid else UNKNOWN_VARIANCE
+    return msg
+
+
+def steering_msg(angle: SteeringAngle, mdps: MdpsStatus | None, stamp: Time) -> JointState:
+    """/vehicle/steering: one joint STEERING_JOINT (see there)."""
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = [STEERING_JOINT]
+    msg.position = [float(angle.road_wheel_angle)]
+    msg.velocity = [float(angle.road_wheel_rate)]
+    msg.effort = [float(mdps.driver_torque) if mdps is not None else 0.0]
+    return msg
+
+
+def _diag(values: list[float]) -> list[float]:
+    out = [0.0] * 36
+    for i, v in enumerate(values):
+        out[7 * i] = float(v)
+    return out
+
+
+def ground_truth_msg(state, stamp: Time, world_frame: str, base_frame: str) -> Odometry:
+    """/sim/ground_truth from a vehicle.VehicleState: pose (x, y, yaw) in world_frame, twist
+    (vx, vy, yaw rate) in base_frame (body, at the CG), exact: covariances zero."""
+    msg = Odometry()
+    msg.header.stamp, msg.header.frame_id = stamp, world_frame
+    msg.child_frame_id = base_frame
+    msg.pose.pose.position.x, msg.pose.pose.position.y = float(state.x), float(state.y)
+    msg.pose.pose.orientation = yaw_to_quaternion(float(state.yaw))
+    msg.twist.twist.linear.x, msg.twist.twist.linear.y = float(state.vx), float(state.vy)
+    msg.twist.twist.angular.z = float(state.yaw_rate)
+    return msg
+
+
+def pose_msg(reading, stamp: Time, world_frame: str, base_frame: str, position_std: float,
+             yaw_std: float, speed_std: float, yaw_rate_std: float) -> Odometry:
+    """/localization/odometry from a vehicle.PoseReading (the GNSS/INS stand-in); the
+    covariances are the configured noise (z, roll, pitch: UNKNOWN_VARIANCE)."""
+    msg = Odometry()
+    msg.header.stamp, msg.header.frame_id = stamp, world_frame
+    msg.child_frame_id = base_frame
+    msg.pose.pose.position.x, msg.pose.pose.position.y = float(reading.x), float(reading.y)
+    msg.pose.pose.orientation = yaw_to_quaternion(float(reading.yaw))
+    msg.pose.covariance = _diag([position_std ** 2, position_std ** 2, UNKNOWN_VARIANCE,
+                                 UNKNOWN_VARIANCE, UNKNOWN_VARIANCE, yaw_std ** 2])
+    msg.twist.twist.linear.x, msg.twist.twist.linear.y = float(reading.vx), float(reading.vy)
+    msg.twist.twist.angular.z = float(reading.yaw_rate)
+    msg.twist.covariance = _diag([speed_std ** 2, speed_std ** 2, UNKNOWN_VARIANCE,
+                                  UNKNOWN_VARIANCE, UNKNOWN_VARIANCE, yaw_rate_std ** 2])
+    return msg
+
+
+def accel_msg(state, stamp: Time, base_frame: str, yaw_accel: float = 0.0) -> AccelStamped:
+    """/sim/ground_truth_accel: true a_x, a_y (body, m/s^2, what an IMU at the CG measures,
+    centripetal terms included) in accel.linear; yaw acceleration (rad/s^2) in angular.z."""
+    msg = AccelStamped()
+    msg.header.stamp, msg.header.frame_id = stamp, base_frame
+    msg.accel.linear.x, msg.accel.linear.y = float(state.a_x), float(state.a_y)
+    msg.accel.angular.z = float(yaw_accel)
+    return msg
+
+
+def jerk_msg(state, stamp: Time, base_frame: str) -> AccelStamped:
+    """/sim/ground_truth_jerk: true j_x, j_y (body, m/s^3, the time derivatives of a_x, a_y)
+    carried in accel.linear of an AccelStamped (the units are m/s^3, not m/s^2)."""
+    msg = AccelStamped()
+    msg.header.stamp, msg.header.frame_id = stamp, base_frame
+    msg.accel.linear.x, msg.accel.linear.y = float(state.j_x), float(state.j_y)
+    return msg

@@ -1,0 +1,534 @@
+"""Node `can_bridge`: the controller's command through the safety layer onto CAN, and the
+car's CAN feedback back to ROS (docs/nodes.md#can_bridge; core: opm_control/can/).
+
+    python -m opm_control.nodes.can_bridge --ros-args -p interface:=socketcan -p channel:=can0
+
+Threads: a BusLink reader thread feeds every received frame to the CanBridge core; a send
+thread steps the core and sends the command frames at 100 Hz on absolute deadlines (steady
+clock; under use_sim_time the simulated time, woken by every /clock update, which a helper
+node takes in a thread of its own so a busy executor cannot hold the simulated time back);
+the executor runs the subscriptions, services and diagnostics. One lock guards the core, so
+reading the bus never holds up a send for longer than one frame's decode. The send loop is not
+an rclpy timer: in Python the executor's timers showed tens of milliseconds of jitter whenever
+other callbacks were busy (the multi-threaded executor spins while a callback group is taken);
+a dedicated thread keeps it to the interpreter's switch interval (set to 1 ms here).
+"""
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import threading
+import time
+from collections import deque
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import rclpy
+from geometry_msgs.msg import TwistStamped
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+
+from .. import topics
+from ..can import COMMAND_KINDS, CanBridge, Kind, Reason, SafetyState
+from ..can.bus import BusConfig, BusLink
+from ..opm import preset
+from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, steering_msg, time_from_msg,
+                           time_msg, twist_msg)
+from ..ros.params import declare as declare_from_config
+from ..ros.qos import LATCHED, STREAM
+from ..ros.runner import run
+from ..vehicle import LongitudinalMap, VehicleParams
+
+DESCRIPTIONS = {
+    "interface": "python-can interface: socketcan, udp_multicast, virtual, pcan, ...",
+    "channel": "python-can channel: vcan0, can0, or a multicast group for udp_multicast",
+    "bitrate": "bit/s; 0 leaves it to the interface",
+    "reconnect_min_s": "s before the first reconnection attempt after the bus went away",
+    "reconnect_max_s": "s, longest wait between reconnection attempts (doubling backoff)",
+    "can_yaml": "CAN mapping and safety limits; empty: config/can.yaml",
+    "vehicle_yaml": "vehicle whose pedal map the safety layer uses; empty: config/vehicle.yaml",
+    "auto_engage": "engage once by itself: fresh command, feedback healthy for 1 s",
+    "initial_preset": "OPM preset used until /opm/active arrives",
+    "base_frame": "frame_id of /vehicle/twist and /vehicle/imu",
+    "jitter_window_s": "s of ticks over which send jitter and latency are reported",
+    "diagnostics_period": "s between /diagnostics messages",
+}
+
+#: Why engagement was refused, for people.
+EXPLAIN = {
+    Reason.COMMAND_STALE: f"no fresh command on {topics.CONTROL_COMMAND}",
+    Reason.FEEDBACK_TIMEOUT: "vehicle feedback missing or late",
+    Reason.RX_BAD_FRAMES: "a run of bad feedback frames",
+    Reason.MDPS_FAULT: "the MDPS reports a fault",
+    Reason.BRAKE_FAULT: "the brake reports a fault",
+    Reason.DRIVER_STEERING: "the driver is steering",
+    Reason.DRIVER_BRAKE: "the driver is braking",
+    Reason.DRIVER_THROTTLE: "the driver is pressing the accelerator",
+}
+#: /clock as rclpy's TimeSource takes it: the newest only.
+CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: Under use_sim_time, slots of simulated time the send loop still fills after /clock jumped.
+SIM_CATCH_UP = 5
+#: auto_engage waits for this long a stretch of healthy feedback, s.
+AUTO_ENGAGE_SETTLE_S = 1.0
+#: Disengagement reasons that are the driver's doing (WARN), not a fault (ERROR).
+DRIVER_REASONS = {Reason.DRIVER_STEERING, Reason.DRIVER_BRAKE, Reason.DRIVER_THROTTLE}
+
+
+def percentiles(values, qs=(50, 99)) -> dict[str, float]:
+    if not values:
+        return {f"p{q}": math.nan for q in qs} | {"max": math.nan}
+    arr = np.asarray(values, dtype=float)
+    out = {f"p{q}": float(np.percentile(arr, q)) for q in qs}
+    out["max"] = float(arr.max())
+    return out
+
+
+class CanBridgeNode(Node):
+    def __init__(self) -> None:
+        super().__init__(topics.CAN_BRIDGE_NODE)
+        cfg = declare_from_config(self, DESCRIPTIONS, section=topics.CAN_BRIDGE_NODE)
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        self._sim_now = 0.0                  # s, the latest /clock (use_sim_time)
+        self._clock_tick = threading.Event()
+        self._clock_node = None
+        bus_cfg = BusConfig(str(cfg["interface"]), str(cfg["channel"]), int(cfg["bitrate"]),
+                            float(cfg["reconnect_min_s"]), float(cfg["reconnect_max_s"]))
+        vehicle = VehicleParams.load(cfg["vehicle_yaml"] or None)
+        self.bridge = CanBridge.from_config(preset(str(cfg["initial_preset"])),
+                                            LongitudinalMap(vehicle), cfg["can_yaml"] or None)
+        codec = self.bridge.codec
+        self._period = 1.0 / max(codec.rate_hz(k) for k in COMMAND_KINDS)
+        self._frame = str(cfg["base_frame"])
+        imu = vehicle.sensors.imu
+        self._imu_std = (imu.accel_noise_std, imu.yaw_rate_noise_std)
+        self._auto_engage = bool(cfg["auto_engage"])
+        self._healthy_since: float | None = None
+        self._lock = threading.Lock()
+        self._state_lock = threading.Lock()
+
+        # bookkeeping (under the lock)
+        window = max(int(float(cfg["jitter_window_s"]) / self._period), 10)
+        self._intervals: deque = deque(maxlen=window)     # s between sends
+        self._latencies: deque = deque(maxlen=window)     # s command arrival -> its frame sent
+        self._last_send: float | None = None
+        self._cmd_arrival: float | None = None            # _tick_time(), not yet sent
+        self._commands = 0
+        self._bad_commands = 0
+        self._last_bad_command = ""
+        self._opm_source = f"initial_preset {cfg['initial_preset']}"
+        self._opm_refused = 0
+        self._last_refusal = ""
+        self._state = (self.bridge.safety.state, self.bridge.safety.reason)
+        self._published: dict[Kind, object] = {}
+        self._ticks = 0
+        self._late_ticks = 0         # sent more than 1.5 periods after the previous one
+        self._missed_ticks = 0       # periods skipped because the loop was that late
+        self._max_jitter = 0.0       # s, since start
+
+        self._pub_twist = self.create_publisher(TwistStamped, topics.VEHICLE_TWIST, STREAM)
+        self._pub_imu = self.create_publisher(Imu, topics.VEHICLE_IMU, STREAM)
+        self._pub_steer = self.create_publisher(JointState, topics.VEHICLE_STEERING, STREAM)
+        self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        io_group = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(JointState, topics.CONTROL_COMMAND, self._on_command, STREAM,
+                                 callback_group=io_group)
+        self.create_subscription(Float64MultiArray, topics.OPM_ACTIVE, self._on_opm, LATCHED,
+                                 callback_group=io_group)
+        self.create_service(Trigger, topics.ENGAGE, self._srv_engage, callback_group=io_group)
+        self.create_service(Trigger, topics.DISENGAGE, self._srv_disengage,
+                            callback_group=io_group)
+
+        own = {codec.frame_id(k) for k in COMMAND_KINDS}
+        self.link = BusLink(bus_cfg, self._on_frame, own_ids=own).start()
+        self._bus_state = "starting"      # so the first state, up or down, is logged
+        self._stop = threading.Event()
+        if self._sim_time:
+            self._start_clock_reader()
+        self._sender = threading.Thread(target=self._send_loop, name="can-tx", daemon=True)
+        self._sender.start()
+        self.create_timer(float(cfg["diagnostics_period"]), self._publish_diagnostics,
+                          callback_group=io_group)
+        self.get_logger().info(
+            f"bus {bus_cfg.describe()}, sending at {1.0 / self._period:.0f} Hz, "
+            f"OPM {self.bridge.safety.opm} until {topics.OPM_ACTIVE} arrives"
+            f"{', auto_engage' if self._auto_engage else ''}")
+
+    # -- time -----------------------------------------------------------------------------------
+    def _now(self) -> float:
+        if self._sim_time:
+            return self._sim_now
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _start_clock_reader(self) -> None:
+        """Under use_sim_time: /clock taken by a helper node spun by its own executor in its
+        own thread, so the send loop and the frame stamps follow the simulated time however
+        busy the node's executor is (the node's own clock follows /clock too, for stamps of
+        /diagnostics and its timers)."""
+        self._clock_node = rclpy.create_node(f"{self.get_name()}_clock", context=self.context,
+                                             use_global_arguments=False,  # not our remaps
+                                             start_parameter_services=False,
+                                             enable_rosout=False)
+        self._clock_node.create_subscription(Clock, topics.CLOCK, self._on_clock, CLOCK_QOS)
+        self._clock_exec = SingleThreadedExecutor(context=self.context)
+        self._clock_exec.add_node(self._clock_node)
+        threading.Thread(target=self._spin_clock, name="clock", daemon=True).start()
+
+    def _spin_clock(self) -> None:
+        try:
+            self._clock_exec.spin()
+        except Exception:      # shutting down
+            pass
+
+    def _on_clock(self, msg: Clock) -> None:
+        t = time_from_msg(msg.clock)
+        if t >= self._sim_now or t < self._sim_now - 1.0:   # ignore reordering, follow a reset
+            self._sim_now = t
+        self._clock_tick.set()
+
+    def _tick_time(self) -> float:
+        """Clock of the jitter measurement: steady wall time, or ROS time under sim time."""
+        return self._now() if self._sim_time else time.monotonic()
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _on_frame(self, frame) -> None:       # BusLink reader thread
+        now = self._now()
+        with self._lock:
+            self.bridge.receive(frame, now)
+
+    def _on_command(self, msg: JointState) -> None:
+        now = self._now()
+        try:
+            cmd = command_from_msg(msg, now)
+        except ValueError as exc:
+            with self._lock:
+                self._bad_commands += 1
+                first = self._last_bad_command != str(exc)
+                self._last_bad_command = str(exc)
+            if first:
+                self.get_logger().error(f"ignoring malformed command: {exc}")
+            return
+        with self._lock:
+            self.bridge.set_command(cmd)
+            self._commands += 1
+            if self._cmd_arrival is None:
+                self._cmd_arrival = self._tick_time()
+
+    def _on_opm(self, msg: Float64MultiArray) -> None:
+        try:
+            opm = opm_from_msg(msg)
+            with self._lock:
+                self.bridge.safety.set_opm(opm)
+                self._opm_source = topics.OPM_ACTIVE
+        except ValueError as exc:
+            with self._lock:
+                self._opm_refused += 1
+            self.get_logger().error(f"refused OPM on {topics.OPM_ACTIVE}: {exc}; keeping "
+                                    f"{self.bridge.safety.opm}")
+            return
+        self.get_logger().info(f"OPM now {opm}")
+
+    # -- engagement -----------------------------------------------------------------------------
+    def _engage_locked(self, now: float) -> tuple[bool, str]:
+        if self.bridge.safety.state is SafetyState.ENGAGED:
+            return True, "already engaged"
+        ok, reason = self.bridge.engage(now)
+        if ok:
+            return True, "engaged"
+        detail = EXPLAIN.get(reason, "")
+        if reason is Reason.FEEDBACK_TIMEOUT:
+            stale = self.bridge.rx.monitor.timed_out(now)
+            detail += f": {', '.join(str(k) for k in stale)}"
+        self._last_refusal = f"{reason}: {detail}" if detail else str(reason)
+        return False, self._last_refusal
+
+    def _auto_engage_step(self, now: float) -> None:
+        """auto_engage: engage once the feedback has been healthy for AUTO_ENGAGE_SETTLE_S
+        (not at the first frame of a link that is still settling) and a command is fresh."""
+        fb = self.bridge.feedback(now)
+        if self.bridge.safety.fault_reason(fb) is not Reason.NONE:
+            self._healthy_since = None
+        elif self._healthy_since is None:
+            self._healthy_since = now
+        elif now - self._healthy_since >= AUTO_ENGAGE_SETTLE_S:
+            ok, _ = self._engage_locked(now)
+            if ok:
+                self._auto_engage = False
+
+    def _srv_engage(self, request, response):
+        with self._lock:
+            response.success, response.message = self._engage_locked(self._now())
+        if response.success:
+            self._auto_engage = False
+        else:
+            self.get_logger().warning(f"engage refused: {response.message}")
+        self._check_state()
+        return response
+
+    def _srv_disengage(self, request, response):
+        with self._lock:
+            self.bridge.disengage(Reason.USER)
+        self._auto_engage = False
+        response.success, response.message = True, "disengaged"
+        self._check_state()
+        return response
+
+    # -- the 100 Hz send loop ------------------------------------------------------------------
+    def _send_loop(self) -> None:
+        try:
+            if self._sim_time:
+                self._loop_ros_time()
+            else:
+                self._loop_steady()
+        except Exception as exc:  # a bug: say so loudly; the car's command timeout takes over
+            self.get_logger().fatal(f"send loop failed, no more command frames: {exc!r}")
+            raise
+
+    def _loop_steady(self) -> None:
+        period = self._period
+        due = time.monotonic() + period
+        while not self._stop.is_set():
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+                continue
+            self._tick()
+            due += period
+            behind = time.monotonic() - due
+            if behind > period:              # whole periods missed: skip them, keep the phase
+                missed = int(behind // period) + 1
+                due += missed * period
+                with self._lock:
+                    self._missed_ticks += missed
+
+    def _loop_ros_time(self) -> None:
+        period = self._period
+        woken = self._clock_tick
+        due = None
+        while not self._stop.is_set():
+            woken.clear()
+            now = self._now()
+            if now <= 0.0:                   # no /clock yet
+                woken.wait(0.05)
+                continue
+            if due is None or now < due - 2 * period:   # first tick, or time went back
+                due = now
+            if now < due:
+                woken.wait(0.05)
+                continue
+            if now - due > SIM_CATCH_UP * period:      # too far behind: skip, keep the phase
+                missed = int((now - due) // period)
+                due += missed * period
+                with self._lock:
+                    self._missed_ticks += missed
+            # Each 10 ms slot of simulated time gets its tick, at the slot's time, even when
+            # /clock jumped over it (a /clock message taken late or dropped): the frames are
+            # due by simulated time and the receiver checks them on it.
+            if now - due >= period:
+                with self._lock:
+                    self._late_ticks += 1        # a slot filled after /clock passed it
+            self._tick(due)
+            due += period
+
+    def _tick(self, now: float | None = None) -> None:
+        if now is None:
+            now = self._now()
+        with self._lock:
+            if self._auto_engage and self.bridge.safety.state is not SafetyState.ENGAGED:
+                self._auto_engage_step(now)
+            step = self.bridge.step(now)
+            arrival, self._cmd_arrival = self._cmd_arrival, None
+            t = now if self._sim_time else time.monotonic()
+            if self._last_send is not None:
+                interval = t - self._last_send
+                self._intervals.append(interval)
+                if interval > 1.5 * self._period:
+                    self._late_ticks += 1
+                if abs(interval - self._period) > self._max_jitter:
+                    self._max_jitter = abs(interval - self._period)
+            self._last_send = t
+            self._ticks += 1
+            rx = self.bridge.rx
+            imu, sas = rx.imu(), rx.get(Kind.STEERING_ANGLE)
+            wheels, mdps = rx.get(Kind.WHEEL_SPEEDS), rx.get(Kind.MDPS)
+            checkers = rx.monitor.checkers
+        self.link.send(step.frames)
+        if arrival is not None:
+            latency = self._tick_time() - arrival
+            with self._lock:
+                self._latencies.append(latency)
+        self._publish_feedback(imu, sas, wheels, mdps, checkers)
+        self._check_state()
+
+    def _stamp(self, checkers, kind: Kind):
+        t = checkers[kind].last_accepted if kind in checkers else None
+        return time_msg(t) if t is not None else self.get_clock().now().to_msg()
+
+    def _fresh(self, kind: Kind, record, pub) -> bool:
+        """A record not published yet, and someone to publish it to (building messages for
+        nobody costs the 100 Hz loop time)."""
+        if record is None or self._published.get(kind) is record:
+            return False
+        self._published[kind] = record
+        return pub.get_subscription_count() > 0
+
+    def _publish_feedback(self, imu, sas, wheels, mdps, checkers) -> None:
+        if self._fresh(Kind.IMU, imu, self._pub_imu):
+            self._pub_imu.publish(imu_msg(imu, self._stamp(checkers, Kind.IMU), self._frame,
+                                          *self._imu_std))
+        if self._fresh(Kind.STEERING_ANGLE, sas, self._pub_steer):
+            self._pub_steer.publish(steering_msg(sas, mdps,
+                                                 self._stamp(checkers, Kind.STEERING_ANGLE)))
+        if self._fresh(Kind.WHEEL_SPEEDS, wheels, self._pub_twist):
+            yaw_rate = imu.yaw_rate if imu is not None else 0.0
+            self._pub_twist.publish(twist_msg(wheels.mean, yaw_rate,
+                                              self._stamp(checkers, Kind.WHEEL_SPEEDS),
+                                              self._frame))
+
+    def _check_state(self) -> None:
+        """Log and report at once when the safety state or the bus state changes."""
+        with self._state_lock:
+            safety = self.bridge.safety
+            state = (safety.state, safety.reason)
+            bus = self.link.state
+            if bus == "down" and self._bus_state == "starting" and not self.link.last_error:
+                bus = "starting"                 # still opening: nothing to report yet
+            if state == self._state and bus == self._bus_state:
+                return
+            old_state, old_bus = self._state, self._bus_state
+            self._state, self._bus_state = state, bus
+        if state != old_state:
+            st, reason = state
+            log = self.get_logger()
+            if st is SafetyState.ENGAGED:
+                log.info("engaged")
+            elif st is SafetyState.STOPPING:
+                log.warning(f"controlled stop: {reason} (MDPS released, decelerating within "
+                            f"the OPM)")
+            elif reason in (Reason.USER, Reason.NONE):
+                log.info(f"disengaged ({reason})")
+            else:
+                log.error(f"disengaged: {reason} ({EXPLAIN.get(reason, '')}{self._rx_detail()})")
+        if bus != old_bus:
+            if bus == "up":
+                self.get_logger().info(f"bus {self.link.config.describe()} up")
+            else:
+                self.get_logger().error(f"bus {self.link.config.describe()} down: "
+                                        f"{self.link.last_error}; reconnecting")
+        self._publish_diagnostics()
+
+    def _rx_detail(self) -> str:
+        """Which feedback is stale or bad, for the log line of a disengagement."""
+        with self._lock:
+            now = self._now()
+            checkers = self.bridge.rx.monitor.checkers
+            stale = [f"{k} {c.age(now) * 1e3:.0f} ms" for k, c in checkers.items()
+                     if c.timed_out(now)]
+            bad = [f"{k} {c.bad_run} bad" for k, c in checkers.items() if c.bad_run]
+        parts = ([f"stale: {', '.join(stale)}"] if stale else []) + bad
+        return f"; {'; '.join(parts)}" if parts else ""
+
+    # -- diagnostics ----------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        with self._lock:
+            safety = self.bridge.safety
+            st, reason = safety.state, safety.reason
+            stats = self.bridge.stats()
+            now = self._now()
+            stale = self.bridge.rx.monitor.timed_out(now)
+            intervals, latencies = list(self._intervals), list(self._latencies)
+            opm = safety.opm
+            max_jitter = self._max_jitter
+            misc = dict(commands=self._commands, bad_commands=self._bad_commands,
+                        last_bad_command=self._last_bad_command, opm_source=self._opm_source,
+                        opm_refused=self._opm_refused, last_refusal=self._last_refusal,
+                        ticks=self._ticks, late_ticks=self._late_ticks,
+                        missed_ticks=self._missed_ticks)
+        # the statistics outside the lock: the send loop must not wait for them
+        jitter = percentiles([abs(i - self._period) * 1e3 for i in intervals])
+        period = percentiles([i * 1e3 for i in intervals], qs=(50,))
+        latency = percentiles([x * 1e3 for x in latencies])
+        name = self.get_name()
+        s_safety = DiagnosticStatus(name=f"{name}: safety", hardware_id="opm_control")
+        if st is SafetyState.ENGAGED:
+            s_safety.level, s_safety.message = DiagnosticStatus.OK, "engaged"
+        elif st is SafetyState.STOPPING:
+            s_safety.level, s_safety.message = DiagnosticStatus.WARN, f"stopping: {reason}"
+        elif reason in (Reason.NONE, Reason.USER):
+            s_safety.level, s_safety.message = DiagnosticStatus.OK, f"disengaged: {reason}"
+        else:
+            s_safety.level = (DiagnosticStatus.WARN if reason in DRIVER_REASONS
+                              else DiagnosticStatus.ERROR)
+            s_safety.message = f"disengaged: {reason}"
+        kv = {"state": str(st), "reason": str(reason), **{f: f"{v:g}" for f, v in
+                                                          opm.as_dict().items()}}
+        kv.update({k: str(v) for k, v in misc.items()})
+        kv.update({k: str(v) for k, v in stats["safety"].items()})
+
+        link = self.link.stats()
+        s_bus = DiagnosticStatus(name=f"{name}: bus", hardware_id=str(link["bus"]))
+        s_bus.level = DiagnosticStatus.OK if link["state"] == "up" else DiagnosticStatus.ERROR
+        s_bus.message = ("up" if link["state"] == "up"
+                         else f"down: {link['last_error']}")
+
+        s_rx = DiagnosticStatus(name=f"{name}: rx", hardware_id="opm_control")
+        s_rx.level = DiagnosticStatus.WARN if stale else DiagnosticStatus.OK
+        s_rx.message = f"stale: {', '.join(str(k) for k in stale)}" if stale else "ok"
+        rx_kv = {"unknown": str(stats["rx"].get("unknown", {}).get("frames", 0)),
+                 "stale": ",".join(str(k) for k in stale)}
+        for kind, counts in stats["rx"].items():
+            if kind == "unknown":
+                continue
+            rx_kv.update({f"{kind}.{k}": str(v) for k, v in counts.items()})
+
+        s_tx = DiagnosticStatus(name=f"{name}: tx", hardware_id="opm_control")
+        s_tx.level = DiagnosticStatus.OK
+        s_tx.message = (f"jitter p99 {jitter['p99']:.2f} ms, command->frame p99 "
+                        f"{latency['p99']:.2f} ms")
+        tx_kv = {f"sent.{k}": str(v) for k, v in stats["tx"].items()}
+        tx_kv.update({f"jitter_{k}_ms": f"{v:.3f}" for k, v in jitter.items()})
+        tx_kv["period_p50_ms"] = f"{period['p50']:.3f}"
+        tx_kv["jitter_max_since_start_ms"] = f"{max_jitter * 1e3:.3f}"
+        tx_kv.update({f"latency_{k}_ms": f"{v:.3f}" for k, v in latency.items()})
+        tx_kv["clock"] = "ros (sim)" if self._sim_time else "steady"
+
+        s_safety.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
+        s_bus.values = [KeyValue(key=k, value=str(v)) for k, v in link.items()]
+        s_rx.values = [KeyValue(key=k, value=v) for k, v in rx_kv.items()]
+        s_tx.values = [KeyValue(key=k, value=v) for k, v in tx_kv.items()]
+        msg = DiagnosticArray(status=[s_safety, s_bus, s_rx, s_tx])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(msg)
+
+    def close(self) -> None:
+        arm_shutdown_guard()
+        self._stop.set()
+        self._sender.join(timeout=1.0)
+        self.link.close()
+        if self._clock_node is not None:
+            self._clock_exec.shutdown(timeout_sec=1.0)
+            self._clock_node.destroy_node()
+
+
+def arm_shutdown_guard(seconds: int = 5) -> None:
+    """End the process if tearing down DDS hangs (Fast DDS 2.14 can deadlock destroying a
+    participant while a peer's endpoints are being removed, spinning with the GIL held):
+    SIGALRM's default action ends it even then."""
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    signal.alarm(seconds)
+
+
+def main(args: list[str] | None = None) -> int:
+    sys.setswitchinterval(0.001)   # a thread waiting for the GIL gets it within 1 ms
+    return run(CanBridgeNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

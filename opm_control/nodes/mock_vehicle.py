@@ -1,0 +1,383 @@
+"""Node `mock_vehicle`: the simulated car at the other end of the CAN bus
+(docs/nodes.md#mock_vehicle; core: opm_control/vehicle/, docs/vehicle.md).
+
+    python -m opm_control.nodes.mock_vehicle --ros-args -p interface:=socketcan -p channel:=vcan0
+    ros2 param set /mock_vehicle mdps_fault true        # fault injection at run time
+
+A simulation thread steps the MockVehicle core at the model rate, paced by the wall clock
+times real_time_factor: before each step it hands the core the frames the BusLink reader
+thread received (stamped with the simulated time), after it sends the feedback frames that
+are due (minus the injected losses and counter errors) and publishes the GNSS/INS pose, the
+ground truth and, with publish_clock, /clock.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import replace
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import AccelStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+
+from .. import topics
+from ..can import COMMAND_KINDS, FEEDBACK_KINDS, Codec
+from ..can.bus import BusConfig, BusLink
+from ..ros.convert import accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_msg
+from ..ros.params import declare as declare_from_config
+from ..ros.params import defaults
+from ..ros.qos import STREAM
+from ..ros.runner import run
+from ..vehicle import MockVehicle, VehicleParams
+from ..vehicle.params import SensorParams
+
+DESCRIPTIONS = {
+    "interface": "python-can interface: socketcan, udp_multicast, virtual, ...",
+    "channel": "python-can channel: vcan0, or a multicast group for udp_multicast",
+    "bitrate": "bit/s; 0 leaves it to the interface",
+    "reconnect_min_s": "s before the first reconnection attempt after the bus went away",
+    "reconnect_max_s": "s, longest wait between reconnection attempts (doubling backoff)",
+    "can_yaml": "CAN mapping; empty: config/can.yaml",
+    "vehicle_yaml": "vehicle model and sensors; empty: config/vehicle.yaml",
+    "initial_x": "initial position x in world_frame, m",
+    "initial_y": "initial position y in world_frame, m",
+    "initial_yaw": "initial heading, rad (counter-clockwise from x)",
+    "initial_speed": "initial speed, m/s (the actuators start holding it)",
+    "publish_clock": "publish /clock from the simulated time (start 0 s)",
+    "real_time_factor": "simulated seconds per wall-clock second (> 0)",
+    "clock_rate_hz": "rate of /clock, Hz of simulated time (at most the model rate)",
+    "ground_truth_rate_hz": "rate of /sim/ground_truth*, Hz of simulated time",
+    "world_frame": "frame_id of the odometry poses",
+    "base_frame": "child_frame_id of the odometry, frame_id of the accelerations",
+    "sensor_noise_scale": "factor on every sensor noise and bias of vehicle.yaml (0: exact)",
+    "sensor_seed": "sensor noise seed; -1: the seed of vehicle.yaml",
+    "diagnostics_period": "s between /diagnostics messages",
+}
+#: Writable at run time: name -> (description, lowest, highest) (None: a bool).
+WRITABLE = {
+    "mdps_fault": ("the MDPS reports a fault and stops following", None, None),
+    "brake_fault": ("the brake reports a fault and stops following", None, None),
+    "frame_loss": ("probability that a feedback frame is not sent", 0.0, 1.0),
+    "counter_errors": ("probability that a feedback frame carries a wrong counter", 0.0, 1.0),
+    "imu_noise_scale": ("factor on the IMU noise (on top of sensor_noise_scale)", 0.0, 1000.0),
+    "driver_torque": ("simulated driver's column torque, Nm (+ left)", -20.0, 20.0),
+    "driver_brake_pedal": ("simulated driver's brake pedal, 0..1", 0.0, 1.0),
+    "driver_accel_pedal": ("simulated driver's accelerator pedal, 0..1", 0.0, 1.0),
+}
+CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+#: Wall-clock seconds the simulation may fall behind before it gives up catching up (on the
+#: wall clock; with publish_clock it slips after two steps).
+MAX_LAG_S = 0.1
+#: Seconds the process may take to shut down after close() (see arm_shutdown_guard).
+SHUTDOWN_GRACE_S = 5
+
+
+def scaled_sensors(sp: SensorParams, k: float, seed: int) -> SensorParams:
+    """Sensor parameters with every noise and bias multiplied by k (and the seed)."""
+    i, g = sp.imu, sp.gnss
+    return replace(
+        sp, seed=sp.seed if seed < 0 else seed,
+        imu=replace(i, accel_noise_std=i.accel_noise_std * k, accel_bias_x=i.accel_bias_x * k,
+                    accel_bias_y=i.accel_bias_y * k, yaw_rate_noise_std=i.yaw_rate_noise_std * k,
+                    yaw_rate_bias=i.yaw_rate_bias * k),
+        wheel_speed=replace(sp.wheel_speed, noise_std=sp.wheel_speed.noise_std * k),
+        steering_angle=replace(sp.steering_angle, noise_std=sp.steering_angle.noise_std * k),
+        gnss=replace(g, position_noise_std=g.position_noise_std * k,
+                     yaw_noise_std=g.yaw_noise_std * k, speed_noise_std=g.speed_noise_std * k,
+                     yaw_rate_noise_std=g.yaw_rate_noise_std * k))
+
+
+class MockVehicleNode(Node):
+    def __init__(self) -> None:
+        super().__init__(topics.MOCK_VEHICLE_NODE)
+        section = topics.MOCK_VEHICLE_NODE
+        cfg = declare_from_config(self, DESCRIPTIONS, section=section, skip=set(WRITABLE))
+        base = defaults(section)
+        self._inject = {}
+        for name, (desc, lo, hi) in WRITABLE.items():
+            rng = "" if lo is None else f" [{lo:g}, {hi:g}]"
+            self._inject[name] = self.declare_parameter(
+                name, base[name], ParameterDescriptor(description=desc + rng)).value
+            reason = self._check(name, self._inject[name])
+            if reason:
+                raise ValueError(reason)
+        if not cfg["real_time_factor"] > 0:
+            raise ValueError(f"real_time_factor: must be > 0, got {cfg['real_time_factor']}")
+        if cfg["sensor_noise_scale"] < 0:
+            raise ValueError(f"sensor_noise_scale: must be >= 0, got {cfg['sensor_noise_scale']}")
+
+        codec = Codec.from_config(cfg["can_yaml"] or None)
+        params = VehicleParams.load(cfg["vehicle_yaml"] or None)
+        params = replace(params, sensors=scaled_sensors(
+            params.sensors, float(cfg["sensor_noise_scale"]), int(cfg["sensor_seed"])))
+        self.mock = MockVehicle(codec, params)
+        self.mock.reset(x=float(cfg["initial_x"]), y=float(cfg["initial_y"]),
+                        yaw=float(cfg["initial_yaw"]), vx=float(cfg["initial_speed"]))
+        rate = params.integration.rate_hz
+        gt_rate = float(cfg["ground_truth_rate_hz"])
+        if not 0 < gt_rate <= rate:
+            raise ValueError(f"ground_truth_rate_hz: must be in (0, {rate:g}], got {gt_rate}")
+        self._gt_every = max(int(round(rate / gt_rate)), 1)
+        clock_rate = float(cfg["clock_rate_hz"])
+        if not 0 < clock_rate <= rate:
+            raise ValueError(f"clock_rate_hz: must be in (0, {rate:g}], got {clock_rate}")
+        self._clock_every = max(int(round(rate / clock_rate)), 1)
+        self._gnss = params.sensors.gnss
+        self._imu_base = self.mock.sensors.imu.p
+        self._rng = np.random.default_rng(params.sensors.seed + 1)
+        self._rtf = float(cfg["real_time_factor"])
+        self._publish_clock = bool(cfg["publish_clock"])
+        self._world, self._base = str(cfg["world_frame"]), str(cfg["base_frame"])
+        self._period = float(cfg["diagnostics_period"])
+        self._lock = threading.Lock()
+        self._rx: deque = deque()
+        self._arrivals = {k: deque(maxlen=2000) for k in COMMAND_KINDS}
+        self._accepted = {k: 0 for k in COMMAND_KINDS}
+        self._fresh = {k: False for k in COMMAND_KINDS}
+        self._timeouts = {k: 0 for k in COMMAND_KINDS}
+        self._injected = {"lost": 0, "counter_errors": 0}
+        self._steps = 0
+        self._overruns = 0
+        self._pace = (time.monotonic(), self.mock.t)
+        self._rtf_measured = math.nan
+        self._apply_injection()
+
+        self._pub_odom = self.create_publisher(Odometry, topics.ODOMETRY, STREAM)
+        self._pub_gt = self.create_publisher(Odometry, topics.GROUND_TRUTH, STREAM)
+        self._pub_acc = self.create_publisher(AccelStamped, topics.GROUND_TRUTH_ACCEL, STREAM)
+        self._pub_jerk = self.create_publisher(AccelStamped, topics.GROUND_TRUTH_JERK, STREAM)
+        self._pub_clock = (self.create_publisher(Clock, topics.CLOCK, CLOCK_QOS)
+                           if self._publish_clock else None)
+        self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        self.add_on_set_parameters_callback(self._judge)
+        self.add_post_set_parameters_callback(self._applied)
+
+        bus_cfg = BusConfig(str(cfg["interface"]), str(cfg["channel"]), int(cfg["bitrate"]),
+                            float(cfg["reconnect_min_s"]), float(cfg["reconnect_max_s"]))
+        own = {codec.frame_id(k) for k in FEEDBACK_KINDS}
+        self.link = BusLink(bus_cfg, self._rx.append, own_ids=own).start()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._simulate, name="sim", daemon=True)
+        self._thread.start()
+        self.create_timer(self._period, self._publish_diagnostics)
+        s = self.mock.state
+        self.get_logger().info(
+            f"bus {bus_cfg.describe()}, model at {rate:g} Hz, real_time_factor {self._rtf:g}"
+            f"{', publishing /clock' if self._publish_clock else ''}; start at x={s.x:g} "
+            f"y={s.y:g} yaw={s.yaw:g} v={s.vx:g}")
+
+    # -- fault injection parameters -------------------------------------------------------------
+    @staticmethod
+    def _check(name: str, value) -> str:
+        _, lo, hi = WRITABLE[name]
+        if lo is None:
+            return "" if isinstance(value, bool) else f"{name}: must be a bool, got {value!r}"
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value) or not lo <= value <= hi:
+            return f"{name}: must be a number in [{lo:g}, {hi:g}], got {value!r}"
+        return ""
+
+    def _judge(self, params) -> SetParametersResult:
+        for p in params:
+            if p.name in WRITABLE:
+                reason = self._check(p.name, p.value)
+                if reason:
+                    return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _applied(self, params) -> None:
+        changed = {p.name: p.value for p in params if p.name in WRITABLE}
+        if not changed:
+            return
+        with self._lock:
+            self._inject.update(changed)
+            self._apply_injection()
+        self.get_logger().warning(f"fault injection: {changed}")
+
+    def _apply_injection(self) -> None:
+        j, m = self._inject, self.mock
+        m.faults.mdps, m.faults.brake = bool(j["mdps_fault"]), bool(j["brake_fault"])
+        m.driver.torque = float(j["driver_torque"])
+        m.driver.brake_pedal = float(j["driver_brake_pedal"])
+        m.driver.accel_pedal = float(j["driver_accel_pedal"])
+        k, b = float(j["imu_noise_scale"]), self._imu_base
+        m.sensors.imu.p = replace(b, accel_noise_std=b.accel_noise_std * k,
+                                  yaw_rate_noise_std=b.yaw_rate_noise_std * k)
+
+    def _corrupt(self, frames):
+        loss, errors = float(self._inject["frame_loss"]), float(self._inject["counter_errors"])
+        if loss <= 0.0 and errors <= 0.0:
+            return frames
+        codec, out = self.mock.codec, []
+        for f in frames:
+            if loss > 0.0 and self._rng.random() < loss:
+                self._injected["lost"] += 1
+                continue
+            if errors > 0.0 and self._rng.random() < errors:
+                r = codec.decode_frame(f)
+                if r.ok:
+                    modulo = 1 << codec.counter_bits(r.kind)
+                    wrong = (r.counter + int(self._rng.integers(1, modulo))) % modulo
+                    f = codec.encode(r.record, wrong, timestamp=f.timestamp)
+                    self._injected["counter_errors"] += 1
+            out.append(f)
+        return out
+
+    # -- the simulation thread -------------------------------------------------------------------
+    def _simulate(self) -> None:
+        dt = self.mock.dt
+        period = dt / self._rtf
+        # On /clock the simulated time is ours: when late, let it slip rather than catch up
+        # in a burst (a burst moves /clock ahead of frames still queued at the receivers).
+        # On the wall clock, catch up on short delays to stay with it.
+        max_lag = 2 * period if self._publish_clock else MAX_LAG_S
+        due = time.monotonic()
+        while not self._stop.is_set():
+            wall = time.monotonic()
+            if wall < due:
+                time.sleep(min(due - wall, 0.05))
+                continue
+            if wall - due > max_lag:          # cannot keep up: go on from now
+                self._overruns += 1
+                due = wall
+            due += period
+            try:
+                self._one_step(dt)
+            except Exception as exc:  # a bug must show, not silently freeze the car
+                self.get_logger().error(f"simulation step failed: {exc!r}")
+                raise
+
+    def _one_step(self, dt: float) -> None:
+        with self._lock:
+            m = self.mock
+            while self._rx:
+                frame = self._rx.popleft()
+                verdict = m.receive(frame)
+                if verdict is not None and verdict.accepted and verdict.kind in self._arrivals:
+                    self._arrivals[verdict.kind].append(m.t)
+                    self._accepted[verdict.kind] += 1
+            yaw_rate = m.state.yaw_rate
+            state = m.step()
+            frames = self._corrupt(m.feedback_frames())
+            pose = m.gnss()
+            self._steps += 1
+            steps = self._steps
+            self._watch_commands(state.t)
+        self.link.send(frames)
+        stamp = time_msg(state.t) if self._publish_clock else self.get_clock().now().to_msg()
+        if self._pub_clock is not None and steps % self._clock_every == 0:
+            self._pub_clock.publish(Clock(clock=time_msg(state.t)))
+        if steps % self._gt_every == 0:     # (messages are built only for subscribers)
+            if self._pub_gt.get_subscription_count():
+                self._pub_gt.publish(ground_truth_msg(state, stamp, self._world, self._base))
+            if self._pub_acc.get_subscription_count():
+                self._pub_acc.publish(accel_msg(state, stamp, self._base,
+                                                (state.yaw_rate - yaw_rate) / dt))
+            if self._pub_jerk.get_subscription_count():
+                self._pub_jerk.publish(jerk_msg(state, stamp, self._base))
+        if pose is not None and self._pub_odom.get_subscription_count():
+            g = self._gnss
+            self._pub_odom.publish(pose_msg(pose, stamp, self._world, self._base,
+                                            g.position_noise_std, g.yaw_noise_std,
+                                            g.speed_noise_std, g.yaw_rate_noise_std))
+
+    def _watch_commands(self, t: float) -> None:
+        for kind in COMMAND_KINDS:
+            fresh = not self.mock.rx[kind].timed_out(t)
+            if self._fresh[kind] and not fresh:
+                self._timeouts[kind] += 1
+                what = "MDPS released" if kind.value == "steering_command" else "pedals released"
+                ms = self.mock.codec.timeout_s(kind) * 1e3
+                self.get_logger().warning(
+                    f"{kind} timed out ({ms:.0f} ms without a valid frame): {what}")
+            self._fresh[kind] = fresh
+
+    # -- diagnostics ----------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        wall = time.monotonic()
+        with self._lock:
+            m, s = self.mock, self.mock.state
+            w0, t0 = self._pace
+            if wall > w0:
+                self._rtf_measured = (s.t - t0) / (wall - w0)
+            self._pace = (wall, s.t)
+            window = self._period * self._rtf
+            commands = {}
+            for kind in COMMAND_KINDS:
+                arr = [a for a in self._arrivals[kind] if a > s.t - window]
+                gaps = np.diff([s.t - window] + arr + [s.t]) if arr else [window]
+                commands[kind] = dict(rate_hz=len(arr) / window, max_gap_ms=max(gaps) * 1e3,
+                                      accepted=self._accepted[kind], fresh=self._fresh[kind],
+                                      timeouts=self._timeouts[kind])
+            vehicle = dict(t=s.t, x=s.x, y=s.y, yaw=s.yaw, speed=s.speed, a_x=s.a_x, a_y=s.a_y,
+                           steering_angle=s.steering_angle, throttle=s.throttle, brake=s.brake,
+                           standstill=s.standstill, mdps_active=m.mdps_active,
+                           rejected=m.rejected, unknown=m.unknown, **self._inject)
+            sim = dict(t=s.t, steps=self._steps, real_time_factor=self._rtf,
+                       measured_real_time_factor=self._rtf_measured, overruns=self._overruns,
+                       publish_clock=self._publish_clock,
+                       **{f"injected_{k}": v for k, v in self._injected.items()})
+        name = self.get_name()
+
+        def status(what, level, message, values):
+            st = DiagnosticStatus(name=f"{name}: {what}", hardware_id="opm_control",
+                                  level=level, message=message)
+            st.values = [KeyValue(key=k, value=_fmt(v)) for k, v in values.items()]
+            return st
+
+        faults = [f for f in ("mdps_fault", "brake_fault") if self._inject[f]]
+        v_status = status("vehicle", DiagnosticStatus.WARN if faults else DiagnosticStatus.OK,
+                          f"faults injected: {', '.join(faults)}" if faults
+                          else f"{vehicle['speed']:.2f} m/s", vehicle)
+        stale = [str(k) for k, c in commands.items() if not c["fresh"] and c["accepted"]]
+        c_values = {f"{k}.{f}": v for k, c in commands.items() for f, v in c.items()}
+        c_status = status("commands", DiagnosticStatus.WARN if stale else DiagnosticStatus.OK,
+                          f"timed out: {', '.join(stale)}" if stale else "ok", c_values)
+        link = self.link.stats()
+        b_status = status("bus", DiagnosticStatus.OK if link["state"] == "up"
+                          else DiagnosticStatus.ERROR,
+                          "up" if link["state"] == "up" else f"down: {link['last_error']}", link)
+        s_status = status("sim", DiagnosticStatus.WARN if sim["overruns"] else DiagnosticStatus.OK,
+                          f"t={sim['t']:.2f} s", sim)
+        msg = DiagnosticArray(status=[v_status, c_status, b_status, s_status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(msg)
+
+    def close(self) -> None:
+        arm_shutdown_guard()
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.link.close()
+
+
+def arm_shutdown_guard(seconds: int = SHUTDOWN_GRACE_S) -> None:
+    """End the process if tearing down DDS hangs: Fast DDS 2.14 can deadlock destroying a
+    participant while a peer's endpoints are being removed (the main thread spins in
+    DomainParticipant::set_listener, holding the GIL). SIGALRM's default action ends the
+    process even then; a normal exit within the grace time cancels nothing and loses nothing."""
+    signal.signal(signal.SIGALRM, signal.SIG_DFL)
+    signal.alarm(seconds)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(MockVehicleNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
