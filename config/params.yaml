@@ -105,3 +105,13 @@ mock_vehicle:
     driver_accel_pedal: 0.0     # 0..1
     # Seconds between /diagnostics messages.
     diagnostics_period: 1.0
+
+controller:
+  ros__parameters:
+    # Controller and estimator tuning (plain YAML); empty: config/controller.yaml.
+    controller_config: ""
+    # The vehicle model the controller inverts; empty: config/vehicle.yaml.
+    vehicle_config: ""
+    # Frame of /control/estimated_accel and /control/estimated_jerk.
+    base_frame: base_link
+    diagnostics_period: 1.0

@@ -11,8 +11,8 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-NODES = [("preference", "opm_preference"), ("planner", "planner"), ("can_bridge", "can_bridge"),
-         ("mock_vehicle", "mock_vehicle")]
+NODES = [("preference", "opm_preference"), ("planner", "planner"), ("controller", "controller"),
+         ("can_bridge", "can_bridge"), ("mock_vehicle", "mock_vehicle")]
 
 
 def generate_launch_description():

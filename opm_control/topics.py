@@ -33,3 +33,7 @@ DISENGAGE = "~/disengage"                       # std_srvs/Trigger, on can_bridg
 GROUND_TRUTH_ACCEL = "/sim/ground_truth_accel"  # geometry_msgs/AccelStamped: a_x, a_y (m/s^2)
 GROUND_TRUTH_JERK = "/sim/ground_truth_jerk"    # geometry_msgs/AccelStamped: j_x, j_y (m/s^3)
 CLOCK = "/clock"                                # rosgraph_msgs/Clock (mock_vehicle publish_clock)
+
+# Controller (docs/nodes.md#controller)
+ESTIMATED_ACCEL = "/control/estimated_accel"    # geometry_msgs/AccelStamped: a_x, a_y (m/s^2)
+ESTIMATED_JERK = "/control/estimated_jerk"      # geometry_msgs/AccelStamped: j_x, j_y (m/s^3)

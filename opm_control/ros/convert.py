@@ -281,3 +281,49 @@ def jerk_msg(state, stamp: Time, base_frame: str) -> AccelStamped:
     msg.header.stamp, msg.header.frame_id = stamp, base_frame
     msg.accel.linear.x, msg.accel.linear.y = float(state.j_x), float(state.j_y)
     return msg
+
+
+# -- controller: reading the vehicle topics, publishing the estimates -------------------------
+def odometry_from_msg(msg: Odometry) -> tuple[float, float, float, float, float]:
+    """(stamp s, x, y, yaw, v_x) of /localization/odometry."""
+    return (time_from_msg(msg.header.stamp), msg.pose.pose.position.x,
+            msg.pose.pose.position.y, quaternion_to_yaw(msg.pose.pose.orientation),
+            msg.twist.twist.linear.x)
+
+
+def imu_from_msg(msg: Imu) -> tuple[float, float, float, float]:
+    """(stamp s, a_x, a_y, yaw rate) of /vehicle/imu."""
+    return (time_from_msg(msg.header.stamp), msg.linear_acceleration.x,
+            msg.linear_acceleration.y, msg.angular_velocity.z)
+
+
+def twist_from_msg(msg: TwistStamped) -> tuple[float, float]:
+    """(stamp s, speed from the wheel speeds) of /vehicle/twist."""
+    return time_from_msg(msg.header.stamp), msg.twist.linear.x
+
+
+def steering_from_msg(msg: JointState) -> tuple[float, float]:
+    """(stamp s, road-wheel angle rad) of /vehicle/steering; ValueError if the joint is
+    missing."""
+    names = list(msg.name)
+    if STEERING_JOINT not in names or len(msg.position) != len(names):
+        raise ValueError(f"steering: no {STEERING_JOINT!r} joint with a position in {names}")
+    return time_from_msg(msg.header.stamp), float(msg.position[names.index(STEERING_JOINT)])
+
+
+def estimate_accel_msg(est, stamp: Time, base_frame: str) -> AccelStamped:
+    """/control/estimated_accel: the estimator's a_x, a_y (body, m/s^2) in accel.linear, as
+    /sim/ground_truth_accel carries the truth."""
+    msg = AccelStamped()
+    msg.header.stamp, msg.header.frame_id = stamp, base_frame
+    msg.accel.linear.x, msg.accel.linear.y = float(est.a_x), float(est.a_y)
+    return msg
+
+
+def estimate_jerk_msg(est, stamp: Time, base_frame: str) -> AccelStamped:
+    """/control/estimated_jerk: the estimator's j_x, j_y (m/s^3) in accel.linear, as
+    /sim/ground_truth_jerk carries the truth."""
+    msg = AccelStamped()
+    msg.header.stamp, msg.header.frame_id = stamp, base_frame
+    msg.accel.linear.x, msg.accel.linear.y = float(est.j_x), float(est.j_y)
+    return msg

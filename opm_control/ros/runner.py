@@ -1,6 +1,7 @@
 """Start, spin and stop a node the same way in every executable."""
 from __future__ import annotations
 
+import gc
 import sys
 from typing import Callable
 
@@ -26,6 +27,12 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None, threads: i
         except Exception as exc:  # a node that cannot start says why, then exits non-zero
             rclpy.logging.get_logger("opm_control").fatal(f"cannot start: {exc}")
             return 1
+        # What start-up built (modules, the DBC, models, gain tables) lives as long as the
+        # process: keep it out of the cyclic GC, whose full collections otherwise walk it,
+        # 20-70 ms with every thread stopped (measured in the controller, the bridge and the
+        # mock): longer than the 50 ms feedback timeout of the CAN bridge.
+        gc.collect()
+        gc.freeze()
         executor = (SingleThreadedExecutor() if threads <= 1
                     else MultiThreadedExecutor(num_threads=threads))
         executor.add_node(node)

@@ -1,0 +1,111 @@
+# Controller and estimator of opm_control (opm_control/control/, docs/controller.md).
+# Plain YAML read by opm_control.control.ControllerConfig (not ROS-param format). SI units,
+# except where a key says deg.
+
+controller:
+  rate_hz: 50.0                    # Hz, one step() per period
+  # The plan is re-timed by this factor (v x lambda, a x lambda^2, jerk x lambda^3, travel
+  # time / lambda): the feedback loop's room inside the OPM. 0.9875: +1.3 % travel time buys
+  # 2.5 % of every acceleration limit and 3.7 % of every jerk limit.
+  speed_scale: 0.9875
+  plan_clock_gain_per_s: 2.0       # 1/s, pull of the plan clock towards the car's arc length
+  plan_clock_min_speed_mps: 1.0    # m/s, below this plan speed the plan clock runs with time
+  pose_timeout_s: 0.25             # s, pose older than this -> controlled stop (GNSS 20 Hz)
+  speed_timeout_s: 0.1             # s, wheel speeds older than this -> stop (WHL_SPD11 50 Hz)
+  imu_timeout_s: 0.1               # s, IMU older than this -> stop (ESP12 100 Hz)
+  max_lateral_error_m: 1.5         # m, further off the path -> controlled stop
+  end_distance_m: 0.5              # m before the end of the trajectory: final stop takes over
+  mass_factor: 1.0                 # the controller's mass / vehicle.yaml's (robustness tests)
+  # Adapt the longitudinal map to the estimator's gain theta = m_nom / m (heavier car):
+  adapt_mass: true
+  accel_gain_range: [0.7, 1.3]     # -, theta clamped to this
+  accel_gain_step: 0.01            # -, the map is rebuilt when theta moved this much
+  accel_gain_max_std: 0.01         # -, adapt only once theta is known this well (1 sigma)
+
+lateral:                           # two-degree-of-freedom LQR with curvature preview (docs)
+  # State weights: e_y [m], de_y [m/s], e_psi - e_psi_ss [rad], de_psi [rad/s],
+  # delta - delta_ss [rad]; r: weight on the (commanded - steady-state) road-wheel angle [rad].
+  # Feedback on measured minus expected state: gentle (it sees the estimator's noise).
+  q: [20.0, 1.0, 200.0, 1.0, 0.0]
+  r: 2000.0
+  # Feed-forward: the preview law of this stiff design, run on the nominal model.
+  q_ff: [1000.0, 10.0, 1000.0, 1.0, 0.0]
+  r_ff: 1000.0
+  preview_s: 1.6                   # s of curvature preview
+  dead_time_s: 0.0                 # s, steering dead time in the design model
+  schedule_speeds_mps: [1.0, 30.0, 0.5]   # gain schedule grid: min, max, step
+  max_road_wheel_angle_deg: 32.0   # deg, as the safety layer (the paper's +-32 deg)
+  # Rate limit of the commanded road-wheel angle by speed: 90 % of can.yaml's safety table,
+  # so the safety layer never has to clip the controller.
+  rate_limit_speed_mps: [0.0, 5.0, 15.0, 30.0]
+  rate_limit_windup_deg_s: [27.0, 18.0, 7.2, 2.7]
+  rate_limit_unwind_deg_s: [27.0, 22.5, 10.8, 4.5]
+
+longitudinal:
+  kp_per_s: 0.6                    # 1/s, speed error -> acceleration
+  ki_per_s2: 0.08                  # 1/s^2
+  integrator_limit_mps2: 0.3       # m/s^2
+  feedback_limit_mps2: 0.6         # m/s^2
+  # A car behind the plan catches up with at most this share of a_x_max on top of the plan:
+  # being late is allowed (spatial tracking), overshooting the plan's limits is not.
+  catch_up_share: 0.1              # -
+  tau_throttle_s: 0.6              # s, the controller's model of the powertrain lag
+  tau_brake_s: 0.25                # s, of the brake lag
+  dead_time_s: 0.0                 # s, extra actuator delay the feed-forward looks ahead by
+  accel_margin: 0.015              # -, the governor keeps the request inside OPM * (1 - this)
+  jerk_margin: 0.03                # -, and its rate inside OPM jerk * (1 - this)
+  body_frame: true                 # correct for side slip: the OPM box is in the body frame
+  cornering_drag: true             # feed forward the tyres' cornering drag
+  stop_speed_mps: 0.05             # m/s, below this the stop law holds the brake
+  hold_brake: 0.3                  # 0..1, brake held at standstill
+  # The stop comes off the brake along a(v) = -sqrt(2 * stop_approach * j * v): softer than
+  # the jerk the ramp may use, so the ramp keeps up and the car stops with ~no deceleration.
+  stop_approach: 0.85              # -
+  # A stop with no speed measurement (all feedback stale) runs on the predicted speed; once
+  # that is within its uncertainty (this share of the speed at the start + 0.3 m/s) of rest,
+  # the deceleration is kept gentle, so the car comes to rest softly whenever it really does.
+  blind_speed_uncertainty: 0.05    # -
+  blind_creep_decel_mps2: 0.15     # m/s^2
+  disturbance_observer_gain: 0.0   # 0..1, share of the measured acceleration error compensated
+  disturbance_observer_tau_s: 1.0  # s
+  # Lateral speed governor: never accelerate into the path ahead faster than
+  # a_y_max * (1 - lateral_margin) allows (v^2 kappa over governor_horizon_s of path).
+  lateral_margin: 0.01             # -
+  # and keep |v^3 dkappa/ds + 2 v a kappa| <= j_y_max * (1 - this) ahead; 1 = off (measured:
+  # little effect, ~60 us per step)
+  lateral_jerk_margin: 1.0         # -
+  governor_horizon_s: 1.2          # s
+  governor_points: 12              # -
+
+estimator:
+  snap_psd_x: 0.02                 # (m/s^4)^2/Hz, white snap of the constant-jerk model
+  snap_psd_y: 0.02                 # (m/s^4)^2/Hz
+  accel_bias_psd: 1.0e-8           # (m/s^2)^2/s, IMU bias random walk
+  yaw_jerk_psd: 0.02               # (rad/s^3)^2/Hz
+  gyro_bias_psd: 1.0e-10           # (rad/s)^2/s
+  pose_position_psd: 1.0e-6        # m^2/s, dead-reckoning random walk
+  pose_yaw_psd: 1.0e-8             # rad^2/s
+  vy_offset_psd: 1.0e-4            # (m/s)^2/s, drift of the offset of the rear-axle v_y model
+  accel_noise_mps2: 0.05           # m/s^2, IMU white noise (as vehicle.yaml)
+  yaw_rate_noise_deg_s: 0.10       # deg/s
+  wheel_speed_noise_mps: 0.01      # m/s per wheel
+  wheel_speed_resolution_mps: 0.0086806   # m/s, WHL_SPD11 step 0.03125 km/h
+  pose_position_noise_m: 0.02      # m per axis
+  pose_yaw_noise_deg: 0.2          # deg
+  pose_speed_noise_mps: 0.02       # m/s
+  zero_velocity_update_noise: 0.001   # -, standstill pseudo-measurements (m/s, m/s^2, m/s^3)
+  # The map's gain theta = m_nom / m (a heavier car) is estimated too (random walk).
+  estimate_accel_gain: true
+  accel_gain_psd: 1.0e-6           # 1/s
+  accel_gain_std0: 0.15            # -, initial 1-sigma
+  # Longitudinal: the acceleration the actual pedal positions give through the car's map
+  # (less the cornering drag) is a measurement of a_x + offset; the offset (mass, grade,
+  # map error) is a random walk.
+  model_aided: true
+  model_accel_noise_mps2: 0.002    # m/s^2, 0.1 % pedal resolution
+  model_offset_psd: 1.0e-6         # (m/s^2)^2/s
+  model_min_speed_mps: 0.05        # m/s, the map holds only while the car moves
+  # Lateral: a_y and the yaw rate are coupled through the rear axle (linear tyre):
+  # v_y = l_r r - v_x (l_f m a_y - I_z r') / (L C_r), a_y = v_y' + v_x r.
+  lateral_model: true
+  lateral_model_noise_mps2: 0.01   # m/s^2

@@ -1,0 +1,294 @@
+"""Lateral control: discrete LQR with curvature preview on the dynamic-bicycle path-error model,
+the steering actuator lag (and an optional dead time) in the design model, gain-scheduled on
+speed; steady-state cornering feed-forward; angle and speed-dependent rate limits.
+
+Error model (Rajamani, Vehicle Dynamics and Control, sec. 2.5, with per-axle stiffnesses),
+states x = [e_y, de_y, e_psi, de_psi, delta], input u = commanded road-wheel angle,
+disturbance w = yaw rate of the path (v kappa):
+
+    dx/dt = A(v) x + B u + E(v) w,      d(delta)/dt = (u - delta) / tau_steer
+
+e_y is the lateral offset of the CG (positive left of the path), e_psi = psi - psi_path.
+
+The controller regulates the deviation from steady cornering, x~ = x - x_ss(w), u~ = u - u_ss(w),
+with x_ss, u_ss the exact (nonlinear) steady state of the model's bicycle at (v, kappa): on a
+constant curvature the lateral error goes to zero without an integrator. Curvature changes
+enter x~ as the known disturbance g (w_k - w_k+1), and the LQ-optimal control for a known
+future disturbance adds a preview term (Tomizuka 1975):
+
+    u~_k = -K x~_k - sum_i Kd_i (w_k+i - w_k+i+1),   Kd_i = S^-1 B' (A_cl')^i P g
+
+which also anticipates the steering lag (it is in the model). No rclpy.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm, solve_discrete_are
+
+
+@dataclass(frozen=True)
+class BicycleParams:
+    """The controller's model of the car (per-axle cornering stiffnesses)."""
+    mass: float
+    yaw_inertia: float
+    lf: float
+    lr: float
+    cf: float
+    cr: float
+    tau_steer: float
+
+    @property
+    def wheelbase(self) -> float:
+        return self.lf + self.lr
+
+    @classmethod
+    def from_vehicle(cls, params, mass_factor: float = 1.0) -> "BicycleParams":
+        ch = params.chassis
+        return cls(ch.mass * mass_factor, ch.yaw_inertia * mass_factor, ch.lf, ch.lr,
+                   ch.cornering_stiffness_front, ch.cornering_stiffness_rear,
+                   params.steering.time_constant)
+
+
+@dataclass(frozen=True)
+class Cornering:
+    """Steady cornering of the bicycle at speed v (CG) on curvature kappa."""
+    beta: float         # rad, side slip at the CG (velocity direction minus heading)
+    delta: float        # rad, road-wheel angle
+    fyf: float          # N, front axle lateral force (wheel frame)
+    fyr: float          # N
+    vx: float           # m/s
+    vy: float           # m/s
+    yaw_rate: float     # rad/s
+
+    @property
+    def e_psi(self) -> float:
+        """Heading error psi - psi_path with the CG on the path."""
+        return -self.beta
+
+
+def steady_cornering(p: BicycleParams, v: float, kappa: float, iterations: int = 4) -> Cornering:
+    """Exact steady state of the nonlinear single-track model (slip angles by atan2, front
+    force projected by cos/sin delta, linear tyres) with the CG on a circle of curvature kappa
+    at speed v: yaw rate v kappa, no side-slip change."""
+    r = v * kappa
+    m, L = p.mass, p.wheelbase
+    beta = 0.0
+    vx, vy = v, 0.0
+    fyr = m * r * v * p.lf / L
+    for _ in range(iterations):
+        vx = v * math.cos(beta)
+        fyr = m * r * vx * p.lf / L
+        vy = p.lr * r - vx * math.tan(fyr / p.cr)
+        beta = math.atan2(vy, vx) if v > 1e-6 else p.lr * kappa
+    if v <= 1e-6:
+        delta = math.atan(L * kappa)
+        return Cornering(p.lr * kappa, delta, 0.0, 0.0, 0.0, 0.0, 0.0)
+    delta = math.atan2(vy + p.lf * r, vx)
+    fyf = m * r * vx * p.lr / L
+    for _ in range(iterations):
+        fyf = m * r * vx * p.lr / (L * math.cos(delta))
+        delta = math.atan2(vy + p.lf * r, vx) + fyf / p.cf
+    return Cornering(beta, delta, fyf, fyr, vx, vy, r)
+
+
+def error_model(p: BicycleParams, v: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous (A, B, E) of the 5-state error model at speed v (> 0)."""
+    m, iz, lf, lr, cf, cr = p.mass, p.yaw_inertia, p.lf, p.lr, p.cf, p.cr
+    A = np.zeros((5, 5))
+    A[0, 1] = 1.0
+    A[1, 1] = -(cf + cr) / (m * v)
+    A[1, 2] = (cf + cr) / m
+    A[1, 3] = (-cf * lf + cr * lr) / (m * v)
+    A[1, 4] = cf / m
+    A[2, 3] = 1.0
+    A[3, 1] = -(cf * lf - cr * lr) / (iz * v)
+    A[3, 2] = (cf * lf - cr * lr) / iz
+    A[3, 3] = -(cf * lf * lf + cr * lr * lr) / (iz * v)
+    A[3, 4] = cf * lf / iz
+    A[4, 4] = -1.0 / p.tau_steer
+    B = np.zeros(5)
+    B[4] = 1.0 / p.tau_steer
+    E = np.zeros(5)
+    E[1] = -(cf * lf - cr * lr) / (m * v) - v
+    E[3] = -(cf * lf * lf + cr * lr * lr) / (iz * v)
+    return A, B, E
+
+
+def _discretise(A, B, E, dt, F=None):
+    """ZOH discretisation of dx/dt = A x + B u + E w (+ F dw/dt), u, w, dw/dt held."""
+    n = A.shape[0]
+    F = np.zeros(n) if F is None else F
+    M = np.zeros((n + 3, n + 3))
+    M[:n, :n] = A
+    M[:n, n] = B
+    M[:n, n + 1] = E
+    M[:n, n + 2] = F
+    Md = expm(M * dt)
+    return Md[:n, :n], Md[:n, n], Md[:n, n + 1], Md[:n, n + 2]
+
+
+def _steady_gain(A, B, E) -> tuple[np.ndarray, float]:
+    """x_ss, u_ss per unit w (e_y = de_y = de_psi = 0, delta = u) of the continuous model."""
+    # unknowns e_psi, delta; rows 1 and 3
+    M = np.array([[A[1, 2], A[1, 4] + 0.0], [A[3, 2], A[3, 4]]])
+    rhs = -np.array([E[1], E[3]])
+    e_psi, delta = np.linalg.solve(M, rhs)
+    g = np.array([0.0, 0.0, e_psi, 0.0, delta])
+    return g, float(delta)
+
+
+@dataclass(frozen=True)
+class LateralConfig:
+    # feedback (acts on measured minus model state): low gain, for the estimator's noise
+    q: tuple[float, float, float, float, float] = (20.0, 1.0, 200.0, 1.0, 0.0)
+    r: float = 2000.0
+    # feed-forward design (the LQ-preview law run on the nominal model): high gain, exact
+    q_ff: tuple[float, float, float, float, float] = (1000.0, 10.0, 1000.0, 1.0, 0.0)
+    r_ff: float = 1000.0
+    preview_s: float = 1.6          # s of curvature preview
+    dead_time_s: float = 0.0        # s of steering dead time in the design model
+    speeds: tuple[float, float, float] = (1.0, 30.0, 0.5)   # schedule grid: min, max, step
+    max_angle: float = math.radians(32.0)
+    rate_speed: tuple[float, ...] = (0.0, 5.0, 15.0, 30.0)
+    rate_windup: tuple[float, ...] = tuple(math.radians(a) for a in (27.0, 18.0, 7.2, 2.7))
+    rate_unwind: tuple[float, ...] = tuple(math.radians(a) for a in (27.0, 22.5, 10.8, 4.5))
+
+
+def _lqr(Ad, Bd, q, r):
+    Bm = Bd.reshape(-1, 1)
+    P = solve_discrete_are(Ad, Bm, np.diag(q), np.array([[r]]))
+    S = float(r + (Bm.T @ P @ Bm)[0, 0])
+    K = (Bm.T @ P @ Ad).ravel() / S
+    return K, P, S
+
+
+class LateralController:
+    """Two-degree-of-freedom steering law. Feed-forward: the LQ-preview law of a high-gain
+    design run on the nominal error model (its state x_m is where the car is expected to be,
+    e.g. the heading lag in a clothoid); feedback: a low-gain LQR on the measured minus the
+    expected state, so the estimator's noise meets a gentle loop and the plan a stiff one.
+    ``step`` takes the path errors and the preview of the path yaw rate; returns the
+    road-wheel angle command (rad) and a debug dict."""
+
+    def __init__(self, params: BicycleParams, config: LateralConfig, dt: float):
+        self.p, self.cfg, self.dt = params, config, dt
+        self.n_prev = max(int(round(config.preview_s / dt)), 1)
+        self.n_delay = int(round(config.dead_time_s / dt))
+        vmin, vmax, vstep = config.speeds
+        self.v_grid = np.arange(vmin, vmax + 1e-9, vstep)
+        nv, nx = len(self.v_grid), 5 + self.n_delay
+        self.nx = nx
+        self.K = np.zeros((nv, nx))          # feedback
+        self.Kff = np.zeros((nv, nx))        # feed-forward model's state feedback
+        self.Kd = np.zeros((nv, self.n_prev))
+        self.Ad = np.zeros((nv, nx, nx))
+        self.Bd = np.zeros((nv, nx))
+        self.G = np.zeros((nv, nx))
+        self.poles = np.zeros(nv)
+        for k, v in enumerate(self.v_grid):
+            self._design(k, float(v))
+        self.reset()
+
+    def _design(self, k: int, v: float) -> None:
+        A, B, E = error_model(self.p, v)
+        g, _ = _steady_gain(A, B, E)
+        # d(de_psi)/dt also has -dw/dt (the path's yaw acceleration, v^2 dkappa/ds in a
+        # clothoid), which the constant-curvature model of Rajamani leaves out
+        Fw = np.zeros(5)
+        Fw[3] = -1.0
+        Ad, Bd, _, Fd = _discretise(A, B, E, self.dt, Fw)
+        # x~_k+1 = A x~ + B u~ + G (w_k - w_k+1), G = g - Fd / dt
+        G = g - Fd / self.dt
+        nd = self.n_delay
+        if nd:
+            # input delay chain: z_1 = u_k-1 ... z_nd = u_k-nd; the plant is driven by z_nd
+            n = 5 + nd
+            Aa = np.zeros((n, n))
+            Aa[:5, :5] = Ad
+            Aa[:5, 4 + nd] = Bd
+            for i in range(1, nd):
+                Aa[5 + i, 4 + i] = 1.0
+            Ba = np.zeros(n)
+            Ba[5] = 1.0
+            Ad, Bd = Aa, Ba
+            G = np.concatenate([G, np.full(nd, g[4])])
+        z = np.zeros(nd)
+        K, _, _ = _lqr(Ad, Bd, np.concatenate([np.asarray(self.cfg.q, float), z]), self.cfg.r)
+        Kff, P, S = _lqr(Ad, Bd, np.concatenate([np.asarray(self.cfg.q_ff, float), z]),
+                         self.cfg.r_ff)
+        Acl = Ad - np.outer(Bd, Kff)
+        self.poles[k] = float(np.max(np.abs(np.linalg.eigvals(Ad - np.outer(Bd, K)))))
+        vec = P @ G
+        kd = np.zeros(self.n_prev)
+        AclT = Acl.T
+        for i in range(self.n_prev):
+            kd[i] = float(Bd @ vec) / S
+            vec = AclT @ vec
+        self.K[k], self.Kff[k], self.Kd[k] = K, Kff, kd
+        self.Ad[k], self.Bd[k], self.G[k] = Ad, Bd, G
+
+    def reset(self) -> None:
+        self._last_cmd: float | None = None
+        self._past = [0.0] * self.n_delay      # commands not yet applied (dead time)
+        self.x_m = np.zeros(self.nx)            # the feed-forward model's deviation state
+
+    def _sched(self, v: float):
+        vg = self.v_grid
+        vc = min(max(v, vg[0]), vg[-1])
+        i = min(int((vc - vg[0]) / (vg[1] - vg[0])), len(vg) - 2)
+        f = (vc - vg[i]) / (vg[i + 1] - vg[i])
+        return i, f
+
+    @staticmethod
+    def _mix(tab, i, f):
+        return tab[i] + f * (tab[i + 1] - tab[i])
+
+    def rate_limit(self, v: float, cmd: float, last: float) -> float:
+        c = self.cfg
+        wind = float(np.interp(v, c.rate_speed, c.rate_windup))
+        unwind = float(np.interp(v, c.rate_speed, c.rate_unwind))
+        d = cmd - last
+        away = (d > 0) == (last >= 0) if last != 0 else True
+        lim = (wind if away else unwind) * self.dt
+        return last + min(max(d, -lim), lim)
+
+    def step(self, e_y: float, de_y: float, e_psi: float, de_psi: float, delta: float,
+             v: float, kappa: float, w_preview: np.ndarray) -> tuple[float, dict]:
+        """``w_preview``: path yaw rate v kappa at the next n_prev + 1 controller steps (rad/s),
+        the first the current one. ``delta``: measured road-wheel angle."""
+        c = steady_cornering(self.p, max(v, 0.0), kappa)
+        u_ss = c.delta
+        i, f = self._sched(v)
+        K, Kff, Kd = (self._mix(t, i, f) for t in (self.K, self.Kff, self.Kd))
+        w = np.asarray(w_preview, float)
+        d = w[:-1] - w[1:]
+        nn = min(len(d), len(Kd))
+        # feed-forward: the preview law on the model
+        u_ff = -float(Kff @ self.x_m) - float(Kd[:nn] @ d[:nn])
+        xt = np.empty(self.nx)
+        xt[:5] = (e_y, de_y, e_psi - c.e_psi, de_psi, delta - u_ss)
+        if self.n_delay:
+            xt[5:] = [z - u_ss for z in self._past]
+        fb = -float(K @ (xt - self.x_m))
+        raw = u_ss + u_ff + fb
+        cmd = min(max(raw, -self.cfg.max_angle), self.cfg.max_angle)
+        if self._last_cmd is not None:
+            cmd = self.rate_limit(v, cmd, self._last_cmd)
+        self._last_cmd = cmd
+        if self.n_delay:
+            self._past = [cmd] + self._past[:-1]
+        # propagate the model with its own input
+        Ad, Bd, G = (self._mix(t, i, f) for t in (self.Ad, self.Bd, self.G))
+        self.x_m = Ad @ self.x_m + Bd * u_ff + G * (d[0] if len(d) else 0.0)
+        return cmd, {"delta_ss": u_ss, "delta_fb": fb, "delta_preview": u_ff,
+                     "delta_raw": raw, "e_psi_ss": c.e_psi, "beta_ss": c.beta,
+                     "model_e_y": float(self.x_m[0])}
+
+    def hold(self, cmd: float | None = None) -> float:
+        """Keep the last command (stale pose): returns it."""
+        if cmd is not None:
+            self._last_cmd = cmd
+        return 0.0 if self._last_cmd is None else self._last_cmd

@@ -1,0 +1,408 @@
+"""Longitudinal control: speed tracking with the planned acceleration as feed-forward, taken
+from the plan ahead by each actuator's lag; a PI on the speed error with anti-windup; a
+governor that keeps the commanded acceleration inside the OPM box and its rate inside the OPM
+jerk; and the throttle/brake map that is the exact inverse of the vehicle's
+(LongitudinalMap.pedals_for_accel), corrected for the cornering drag and the body frame.
+
+Why "ahead by the lag": the powertrain and the brake are first-order lags (tau_t = 0.6 s,
+tau_b = 0.25 s). Fed u(t) = a_ref(t + tau), a lag returns a_ref(t) exactly on every ramp, and
+it never asks for more than the plan does (so the request stays inside the OPM, unlike the
+exact inverse a + tau j, which overshoots the box by tau * j_max at every corner of the plan).
+
+The controlled stop (``StopLaw``) is here as well: decelerate with at most the OPM's jerk to
+at most the OPM's deceleration, and come off the brake along a(v) = -sqrt(2 j v) so that the
+deceleration reaches zero when the speed does. No rclpy.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .lateral import BicycleParams, steady_cornering
+
+
+@dataclass(frozen=True)
+class LongitudinalConfig:
+    kp: float = 0.6                 # 1/s, speed error -> acceleration
+    ki: float = 0.08                # 1/s^2
+    i_limit: float = 0.3            # m/s^2, integrator clamp
+    fb_limit: float = 0.6           # m/s^2, feedback clamp
+    tau_throttle: float = 0.6       # s, the controller's model of the powertrain lag
+    tau_brake: float = 0.25         # s, of the brake lag
+    dead_time: float = 0.0          # s, extra actuator delay the feed-forward looks ahead by
+    accel_margin: float = 0.02      # relative: the governor keeps a inside OPM * (1 - margin)
+    jerk_margin: float = 0.03       # relative: and its rate inside OPM jerk * (1 - margin)
+    body_frame: bool = True         # correct the request for side slip (body a_x vs a_t)
+    cornering_drag: bool = True     # feed forward the tyres' cornering drag
+    stop_speed: float = 0.05        # m/s: below this the car is stopped (hold brake)
+    hold_brake: float = 0.3         # 0..1 at standstill
+    stop_approach: float = 0.85     # share of the stop jerk used by the final approach curve
+    blind_speed_uncertainty: float = 0.05   # relative error of the speed predicted blind
+    blind_creep_decel: float = 0.15 # m/s^2, deceleration below that uncertainty, blind
+    dob_gain: float = 0.0           # 0..1: share of the measured accel disturbance compensated
+    dob_tau: float = 1.0            # s, its filter
+    catchup: float = 0.1            # fb <= catchup * a_x_max (m/s^2) when the car is late
+    lateral_jerk_margin: float = 0.04   # relative: and |normal jerk| <= j_y_max (1 - m)
+    lateral_margin: float = 0.01    # relative: speed governor keeps v^2 kappa <= a_y_max (1 - m)
+    governor_horizon: float = 3.0   # s of path ahead the speed governor looks at
+    governor_points: int = 30
+
+
+@dataclass
+class LongOutput:
+    throttle: float
+    brake: float
+    accel_request: float      # m/s^2, tangential acceleration the pedals are meant to give now
+    debug: dict
+
+
+class LongitudinalController:
+    def __init__(self, lmap, params: BicycleParams, config: LongitudinalConfig, dt: float):
+        self.map, self.p, self.cfg, self.dt = lmap, params, config, dt
+        self.mass = params.mass
+        self.reset()
+
+    def reset(self) -> None:
+        self.integ = 0.0
+        self.dob = 0.0
+        self.last_request = 0.0
+        self._model_thr = 0.0
+        self._model_brk = 0.0
+
+    # -- force model --------------------------------------------------------------------------
+    def _long_accel_for(self, a_t: float, v: float, kappa: float) -> float:
+        """Body-x acceleration the longitudinal force must produce (as the map sees it, i.e.
+        F_long / m minus resistances) for a tangential acceleration a_t at speed v on kappa."""
+        if kappa == 0.0 or v <= 0.1:
+            return a_t
+        c = steady_cornering(self.p, v, kappa, iterations=3)
+        a_n = v * v * kappa
+        out = a_t
+        if self.cfg.body_frame:
+            out = a_t * math.cos(c.beta) - a_n * math.sin(c.beta)
+        if self.cfg.cornering_drag:
+            out += c.fyf * math.sin(c.delta) / self.mass
+        return out
+
+    def allocate(self, a_t_thr, v_t, kap_t, a_t_brk, v_b, kap_b, v, a_now, thr0, brk0,
+                 lo, hi, j_lo, j_hi):
+        """Pedals for tangential accelerations wanted one throttle lag (a_t_thr at speed v_t on
+        curvature kap_t) and one brake lag (a_t_brk, v_b, kap_b) from now: never both pedals;
+        the pedal that acts also takes up what the released one still does; a box governor
+        (predicted acceleration inside [lo, hi]) and a jerk governor (rate of the actuators'
+        net force in [j_lo, j_hi] m). Returns (throttle, brake, regime, jerk_limited,
+        box_limited)."""
+        cfg, m, lmap = self.cfg, self.mass, self.map
+        tau_t, tau_b = cfg.tau_throttle, cfg.tau_brake
+        if cfg.dead_time > 0.0:
+            scale_t, scale_b = tau_t / (tau_t + cfg.dead_time), tau_b / (tau_b + cfg.dead_time)
+        else:
+            scale_t = scale_b = 1.0
+        # net force the map must deliver then (drive - brake), N
+        f_thr = m * self._long_accel_for(a_t_thr, v_t, kap_t) + lmap.resistance(v_t)
+        f_brk = m * self._long_accel_for(a_t_brk, v_b, kap_b) + lmap.resistance(v_b)
+        # what the actual pedal positions will still do when the other pedal acts
+        fmax_v = lmap.max_drive_force(max(v, 0.0))
+        fb_max = lmap.brake_force(1.0)
+        if f_brk >= 0.0 and f_thr > 0.0:
+            regime = "throttle"
+            f_brake_left = brk0 * fb_max * math.exp(-tau_t / cfg.tau_brake)
+            thr = (f_thr + f_brake_left) / lmap.max_drive_force(v_t)
+            brk = 0.0
+        else:
+            # braking, or between the throttle's release and the brake's onset: the brake also
+            # takes up what the released throttle will still be driving then
+            f_drive_left = thr0 * fmax_v * math.exp(-tau_b / cfg.tau_throttle)
+            regime = "brake" if f_brk < 0.0 else "release"
+            thr = 0.0
+            brk = max(f_drive_left - f_brk, 0.0) / fb_max
+        thr, brk = min(max(thr, 0.0), 1.0), min(max(brk, 0.0), 1.0)
+        # box governor: the acceleration the held command will produce over the next second
+        # (first-order lags from the actual pedal positions, speed changing as planned)
+        # stays inside [lo, hi] (shifted by the cornering terms of the map's input)
+        box_lim = False
+        if regime == "throttle":
+            off = self._drag(v_t, kap_t)
+            u_max = self._throttle_max(v, a_now, hi + off, thr0, brk0)
+            if thr > u_max:
+                thr, box_lim = max(u_max, 0.0), True
+        else:
+            off = self._drag(v_b, kap_b)
+            b_max = self._brake_max(v, a_now, lo + off, thr0, brk0)
+            if brk > b_max:
+                brk, box_lim = max(b_max, 0.0), True
+        # jerk governor: the rate of the actuators' net force now, dF/dt / m in [j_lo, j_hi]
+        # (a dead time shortens the time the lag gives: the limits shrink with it)
+        sc = scale_t if regime == "throttle" else scale_b
+        j_lo, j_hi = j_lo * sc, j_hi * sc
+        rate_other_t = brk0 * fb_max / tau_b            # brake releasing (commanded 0)
+        rate_other_b = -thr0 * fmax_v / tau_t           # throttle releasing
+        sat = False
+        if regime == "throttle":
+            lo_c = thr0 + tau_t / fmax_v * (m * j_lo - rate_other_t)
+            hi_c = thr0 + tau_t / fmax_v * (m * j_hi - rate_other_t)
+            if hi_c < lo_c:
+                lo_c = hi_c = max(hi_c, 0.0)
+            c = min(max(thr, lo_c), hi_c)
+            if abs(c - thr) > 1e-9:
+                sat = True
+                thr = min(max(c, 0.0), 1.0)
+        else:
+            # dF/dt = rate_other_b - fb_max (brk - brk0) / tau_b
+            lo_c = brk0 + tau_b / fb_max * (rate_other_b - m * j_hi)
+            hi_c = brk0 + tau_b / fb_max * (rate_other_b - m * j_lo)
+            if hi_c < lo_c:
+                lo_c = hi_c = min(max(lo_c, 0.0), 1.0)
+            c = min(max(brk, lo_c), hi_c)
+            if abs(c - brk) > 1e-9:
+                sat = True
+                brk = min(max(c, 0.0), 1.0)
+        return thr, brk, regime, sat, box_lim
+
+    def follow(self, a_now: float, rate: float, v: float, opm, thr_act: float | None,
+               brk_act: float | None, jerk: float) -> tuple[float, float, str]:
+        """Pedals that make the car's acceleration follow a(t) = a_now + rate t (the stop law),
+        through the same allocation and governors as the tracking. Straight-line (no
+        cornering terms)."""
+        cfg = self.cfg
+        thr0 = self._model_thr if thr_act is None else thr_act
+        brk0 = self._model_brk if brk_act is None else brk_act
+        lo = opm.a_x_min * (1.0 - cfg.accel_margin)
+        hi = opm.a_x_max * (1.0 - cfg.accel_margin)
+        ht, hb = cfg.tau_throttle + cfg.dead_time, cfg.tau_brake + cfg.dead_time
+        a_t = min(max(a_now + rate * ht, lo), hi) if rate <= 0 else min(a_now + rate * ht, 0.0)
+        a_b = min(max(a_now + rate * hb, lo), hi) if rate <= 0 else min(a_now + rate * hb, 0.0)
+        v_t = max(v + a_now * ht, 0.0)
+        v_b = max(v + a_now * hb, 0.0)
+        thr, brk, regime, _, _ = self.allocate(a_t, v_t, 0.0, a_b, v_b, 0.0, v, a_now, thr0,
+                                               brk0, lo, hi, -jerk, jerk)
+        dt = self.dt
+        self._model_thr += (thr - self._model_thr) * (1.0 - math.exp(-dt / cfg.tau_throttle))
+        self._model_brk += (brk - self._model_brk) * (1.0 - math.exp(-dt / cfg.tau_brake))
+        return thr, brk, regime
+
+    def lateral_governor(self, ref, s: float, v: float, opm, a_plan: float) -> float:
+        """Largest tangential acceleration with which v^2 + 2 a ds stays below the speed the
+        path ahead allows: a_y = v^2 kappa <= a_y_max (1 - lateral_margin) (less the side-slip
+        share a_t sin(beta) of the body-frame a_y) and the normal jerk
+        |v^3 dkappa/ds + 2 v a kappa| <= j_y_max (1 - lateral_jerk_margin)."""
+        cfg = self.cfg
+        n = cfg.governor_points
+        ds = np.arange(1, n + 1) * (max(v, 1.0) * cfg.governor_horizon / n)
+        sa = s + ds
+        kap = ref.curvature_at_s(sa)
+        akap = np.abs(kap)
+        lim = opm.a_y_max * (1.0 - cfg.lateral_margin)
+        if cfg.body_frame:
+            # sin(beta) ~ kappa (l_r - m l_f v^2 / (C_r L)) (steady state)
+            p = self.p
+            sb = akap * abs(p.lr - p.mass * p.lf * v * v / (p.cr * p.wheelbase))
+            lim = lim - max(a_plan, 0.0) * sb
+        vmax2 = np.where(akap > 1e-6, lim / np.maximum(akap, 1e-6), 1e6)
+        if cfg.lateral_jerk_margin < 1.0:
+            jl = opm.j_y_max * (1.0 - cfg.lateral_jerk_margin)
+            dk = ref.dkappa_at_s(sa)
+            ap = np.interp(sa, ref.s, ref.a_x)
+            # first speed at which |v^3 dk + 2 v a kappa| reaches jl (bisection, per point)
+            lo = np.zeros(n)
+            hi = np.full(n, 40.0)
+            for _ in range(18):
+                mid = 0.5 * (lo + hi)
+                over = np.abs(mid ** 3 * dk + 2.0 * mid * ap * kap) > jl
+                hi = np.where(over, mid, hi)
+                lo = np.where(over, lo, mid)
+            vmax2 = np.minimum(vmax2, lo * lo)
+        return float(np.min((vmax2 - v * v) / (2.0 * ds)))
+
+    def _drag(self, v: float, kappa: float) -> float:
+        """Cornering drag F_yf sin(delta) / m (steady state), m/s^2."""
+        if kappa == 0.0 or v <= 0.1 or not self.cfg.cornering_drag:
+            return 0.0
+        c = steady_cornering(self.p, v, kappa, iterations=3)
+        return c.fyf * math.sin(c.delta) / self.mass
+
+    def body_jerk_extra(self, ref, now, v: float) -> float:
+        """d/dt of the body a_x = a_t cos(beta) - a_n sin(beta), less the j_t part:
+        -a_t sin(beta) beta' - j_n sin(beta) - a_n cos(beta) beta' (linear steady-state side
+        slip beta = kappa (l_r - c v^2), c = m l_f / (C_r L))."""
+        p = self.p
+        kap = now["curvature"]
+        if v <= 0.5 or kap == 0.0:
+            return 0.0
+        a = now["a_x"]
+        kdot = v * float(ref.dkappa_at_s(now["s"]))
+        c = p.mass * p.lf / (p.cr * p.wheelbase)
+        beta = kap * (p.lr - c * v * v)
+        beta_dot = (p.lr - c * v * v) * kdot - 2.0 * c * v * a * kap
+        a_n = v * v * kap
+        j_n = 2.0 * v * a * kap + v * v * kdot
+        sb, cb = math.sin(beta), math.cos(beta)
+        return -a * sb * beta_dot - j_n * sb - a_n * cb * beta_dot
+
+    _H = np.array([0.1, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.3])
+
+    def _throttle_max(self, v, a_plan, a_hi, thr0, brk0) -> float:
+        """Largest throttle command whose predicted net acceleration stays <= a_hi."""
+        lmap, m, cfg = self.map, self.mass, self.cfg
+        best = 1.0
+        for h in self._H:
+            vh = max(v + a_plan * h, 0.0)
+            e_t = math.exp(-h / cfg.tau_throttle)
+            f_brk = brk0 * lmap.brake_force(1.0) * math.exp(-h / cfg.tau_brake)
+            thr_ok = (a_hi * m + lmap.resistance(vh) + f_brk) / lmap.max_drive_force(vh)
+            u = (thr_ok - thr0 * e_t) / (1.0 - e_t)
+            best = min(best, u)
+        return best
+
+    def _brake_max(self, v, a_plan, a_lo, thr0, brk0) -> float:
+        """Largest brake command whose predicted net acceleration stays >= a_lo."""
+        lmap, m, cfg = self.map, self.mass, self.cfg
+        fbm = lmap.brake_force(1.0)
+        best = 1.0
+        for h in self._H:
+            vh = max(v + a_plan * h, 0.0)
+            e_b = math.exp(-h / cfg.tau_brake)
+            f_drv = thr0 * lmap.max_drive_force(vh) * math.exp(-h / cfg.tau_throttle)
+            brk_ok = (f_drv - lmap.resistance(vh) - a_lo * m) / fbm
+            u = (brk_ok - brk0 * e_b) / (1.0 - e_b)
+            best = min(best, u)
+        return best
+
+    def pedals(self, a_body: float, v: float) -> tuple[float, float]:
+        return self.map.pedals_for_accel(a_body, max(v, 0.0))
+
+    def actuator_accel(self, throttle: float, brake: float, v: float) -> float:
+        """Steady-state acceleration of the current actual pedal positions at speed v."""
+        return self.map.accel_for_pedals(throttle, brake, max(v, 0.0))
+
+    # -- tracking -------------------------------------------------------------------------------
+    def step(self, ref, t_plan: float, rate: float, v: float, opm, thr_act: float | None,
+             brk_act: float | None, a_meas: float | None = None) -> LongOutput:
+        """One step. ``ref``: the Reference; ``t_plan``: the plan time the car is at; ``rate``:
+        plan seconds per second; ``v``: estimated speed; ``thr_act``/``brk_act``: actual pedal
+        positions from the CAN feedback (None: the controller's own model of them)."""
+        cfg, dt, m, lmap = self.cfg, self.dt, self.mass, self.map
+        now = ref.at_time(t_plan)
+        e_v = now["v"] - v
+        # catching up with the plan (car slower than planned) is limited to a small share of
+        # the OPM's acceleration: being late is allowed, overshooting the plan's limits is not
+        fb_hi = min(cfg.fb_limit, cfg.catchup * opm.a_x_max)
+        fb = min(max(cfg.kp * e_v + self.integ + self.dob, -cfg.fb_limit), fb_hi)
+        lo = opm.a_x_min * (1.0 - cfg.accel_margin)
+        hi = opm.a_x_max * (1.0 - cfg.accel_margin)
+        # the plan ahead by each pedal's lag (and the dead time)
+        tau_t, tau_b = cfg.tau_throttle, cfg.tau_brake
+        pt_t = ref.at_time(t_plan + rate * (tau_t + cfg.dead_time))
+        pt_b = ref.at_time(t_plan + rate * (tau_b + cfg.dead_time))
+        dv = v - now["v"]
+        v_t, v_b = max(pt_t["v"] + dv, 0.0), max(pt_b["v"] + dv, 0.0)
+        # lateral speed governor: no acceleration that would carry the car into the path
+        # ahead faster than a_y_max allows there
+        a_gov = self.lateral_governor(ref, now["s"], v, opm, pt_t["a_x"])
+        a_t_thr = min(max(min(pt_t["a_x"] + fb, a_gov), lo), hi)
+        a_t_brk = min(max(min(pt_b["a_x"] + fb, a_gov), lo), hi)
+        thr0 = self._model_thr if thr_act is None else thr_act
+        brk0 = self._model_brk if brk_act is None else brk_act
+        # jerk limits less the body-frame share of the jerk that turning adds (side slip
+        # changing in a clothoid, the normal jerk seen through the slip angle)
+        j_lim = opm.j_x_max * (1.0 - cfg.jerk_margin)
+        j_extra = self.body_jerk_extra(ref, now, v) if cfg.body_frame else 0.0
+        thr, brk, regime, sat, box_lim = self.allocate(
+            a_t_thr, v_t, pt_t["curvature"], a_t_brk, v_b, pt_b["curvature"], v, now["a_x"],
+            thr0, brk0, lo, hi, min(-j_lim - j_extra, 0.0), max(j_lim - j_extra, 0.0))
+        # anti-windup: integrate only while nothing limits the command (or to unwind)
+        gov_lim = a_gov < pt_t["a_x"] + fb or a_gov < pt_b["a_x"] + fb
+        clipped = (sat or box_lim or gov_lim or a_t_thr in (lo, hi) or a_t_brk in (lo, hi)
+                   or fb >= fb_hi or fb <= -cfg.fb_limit)
+        if not clipped or (e_v * self.integ < 0.0):
+            self.integ = min(max(self.integ + cfg.ki * e_v * dt, -cfg.i_limit), cfg.i_limit)
+        # disturbance observer (optional): measured minus expected body acceleration
+        if cfg.dob_gain > 0.0 and a_meas is not None:
+            a_exp = (lmap.drive_force(thr0, v) - lmap.brake_force(brk0) - lmap.resistance(v)) / m
+            k = dt / (cfg.dob_tau + dt)
+            self.dob += k * (cfg.dob_gain * (a_exp - a_meas) - self.dob)
+        # the controller's own model of the pedal positions (when the car does not report them)
+        self._model_thr += (thr - self._model_thr) * (1.0 - math.exp(-dt / tau_t))
+        self._model_brk += (brk - self._model_brk) * (1.0 - math.exp(-dt / tau_b))
+        a_request = min(max(now["a_x"] + fb, lo), hi)
+        self.last_request = a_request
+        a_act = (lmap.drive_force(thr0, v) - lmap.brake_force(brk0) - lmap.resistance(v)) / m
+        return LongOutput(thr, brk, a_request, {
+            "e_v": e_v, "a_fb": fb, "a_int": self.integ, "a_ff_throttle": pt_t["a_x"],
+            "a_ff_brake": pt_b["a_x"], "regime": regime, "jerk_limited": sat,
+            "a_actuator": a_act, "dob": self.dob, "a_gov": a_gov, "j_extra": j_extra})
+
+    _model_thr = 0.0
+    _model_brk = 0.0
+
+
+class StopLaw:
+    """Jerk-limited stop: a(t) ramps (at most j_stop) to a_stop, and on the way back follows
+    a(v) = -sqrt(2 k j_stop v) (k = stop_approach < 1, so the ramp keeps up with it), which
+    reaches 0 when v does. The pedals come from the
+    longitudinal controller's allocation (``lon.follow``: lag preview, the released pedal's
+    residue, jerk and box governors). At rest the brake is held, applied no faster than the
+    stop jerk allows (a speed prediction that reaches 0 early does not jerk a rolling car)."""
+
+    def __init__(self, lmap, config: LongitudinalConfig, dt: float,
+                 lon: "LongitudinalController | None" = None):
+        self.map, self.cfg, self.dt, self.lon = lmap, config, dt, lon
+        self.a = 0.0
+        self.active = False
+        self.stopped = False
+        self.v_pred = 0.0
+        self._hold = 0.0
+        self._v_unc = 0.3
+
+    def start(self, a_now: float, v_now: float) -> None:
+        self.a = a_now
+        self._v_unc = self.cfg.blind_speed_uncertainty * max(v_now, 0.0) + 0.3
+        self.active = True
+        self.stopped = v_now <= 0.0
+        self.v_pred = v_now
+        self._hold = 0.0
+
+    def step(self, v: float | None, opm, standstill: bool = False, a_stop: float | None = None,
+             jerk: float | None = None, thr_act: float | None = None,
+             brk_act: float | None = None) -> tuple[float, float, float, dict]:
+        """(throttle, brake, accel_request, debug). ``v`` None: the speed is stale, the law
+        runs on its own prediction of the speed. ``standstill``: the wheels report rest."""
+        cfg, dt = self.cfg, self.dt
+        j = (jerk if jerk is not None else opm.j_x_max) * (1.0 - cfg.jerk_margin)
+        a_min = (a_stop if a_stop is not None else opm.a_x_min) * (1.0 - cfg.accel_margin)
+        vv = self.v_pred if v is None else v
+        hold_rate = j * self.map._mass / self.map.brake_force(1.0)   # brake fraction per s
+        if standstill or self.stopped or vv <= 0.0:
+            self.stopped = True
+            self.a = 0.0
+            self.v_pred = 0.0
+            base = brk_act if (brk_act is not None and self._hold == 0.0) else self._hold
+            self._hold = min(max(base, 0.0) + hold_rate * dt, cfg.hold_brake)
+            return 0.0, self._hold, 0.0, {"stop_phase": "hold", "v_stop": vv}
+        # (the last centimetres: the rolling resistance, 0.12 m/s^2, vanishes in one step at
+        # rest; cancelling it would need the throttle to lead the releasing brake by its lag,
+        # i.e. both pedals at once, which the safety layer does not allow)
+        target = max(a_min, -math.sqrt(2.0 * cfg.stop_approach * j * max(vv, 0.0)))
+        if v is None and vv < self._v_unc:
+            # blind (no speed): the predicted speed is uncertain by ~v_unc; below it, only a
+            # gentle deceleration, so whenever the car really comes to rest it does so softly
+            target = max(target, -cfg.blind_creep_decel)
+        da = min(max(target - self.a, -j * dt), j * dt)
+        self.a += da
+        rate = da / dt
+        if self.lon is not None:
+            thr, brk, regime = self.lon.follow(self.a, rate, max(vv, 0.0), opm, thr_act,
+                                               brk_act, j)
+        else:
+            vm = max(vv, 0.1)
+            thr, brk = self.map.pedals_for_accel(self.a, vm)
+            tau = cfg.tau_throttle if thr > 0 else cfg.tau_brake
+            thr, brk = self.map.pedals_for_accel(self.a + tau * rate, vm)
+            regime = "throttle" if thr > 0 else "brake"
+        # speed prediction: the lag-compensated pedals make the car follow a(t)
+        self.v_pred = max(vv + self.a * dt, 0.0)
+        self._hold = 0.0
+        return thr, brk, self.a, {"stop_phase": "decel", "stop_target": target, "v_stop": vv,
+                                  "regime": regime}

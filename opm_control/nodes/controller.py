@@ -1,0 +1,176 @@
+"""Node `controller`: the integrated lateral and longitudinal controller with its state
+estimator (docs/nodes.md#controller; core: opm_control/control/, docs/controller.md).
+
+Every 1/rate_hz s it estimates the vehicle state from the latest CAN feedback and pose, steps
+the controller along the planned trajectory and publishes /control/command. Without a valid
+trajectory and OPM it holds the brake; on stale inputs or the end of the trajectory it brings
+the car to a stop within the OPM's deceleration and jerk, and says why on /diagnostics.
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import AccelStamped, TwistStamped
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from sensor_msgs.msg import Imu, JointState
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+from .. import topics
+from ..control.config import ControllerConfig
+from ..control.controller import Controller, Mode
+from ..control.estimator import StateEstimator
+from ..control.reference import Reference
+from ..ros.convert import (command_to_msg, estimate_accel_msg, estimate_jerk_msg,
+                           imu_from_msg, odometry_from_msg, opm_from_msg,
+                           steering_from_msg, time_msg, trajectory_arrays,
+                           twist_from_msg)
+from ..ros.params import declare as declare_from_config
+from ..ros.qos import LATCHED, STREAM
+from ..ros.runner import run
+from ..vehicle.params import VehicleParams
+
+DESCRIPTIONS = {
+    "controller_config": "controller and estimator YAML; empty: config/controller.yaml",
+    "vehicle_config": "vehicle YAML (the model the controller inverts); empty: "
+                      "config/vehicle.yaml",
+    "base_frame": "frame of the estimates",
+    "diagnostics_period": "seconds between /diagnostics messages",
+}
+
+#: Stops for inputs that timed out (Controller.stale_reason).
+STALE_STOPS = ("pose_stale", "speed_stale", "imu_stale")
+
+
+class ControllerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("controller")
+        cfg = declare_from_config(self, DESCRIPTIONS, section="controller")
+        ctl_cfg = ControllerConfig.load(cfg["controller_config"] or None)
+        vp = VehicleParams.load(cfg["vehicle_config"] or None)
+        self._ctl = Controller(ctl_cfg, vp)
+        self._est = StateEstimator(vp, ctl_cfg.estimator)
+        self._frame = cfg["base_frame"]
+        self._step_us: deque[float] = deque(maxlen=1000)
+        self._trajectories = 0
+        self._last_error = ""
+        self._last_out = None
+        self._new_trajectory = False
+
+        self._pub_cmd = self.create_publisher(JointState, topics.CONTROL_COMMAND, STREAM)
+        self._pub_acc = self.create_publisher(AccelStamped, topics.ESTIMATED_ACCEL, STREAM)
+        self._pub_jerk = self.create_publisher(AccelStamped, topics.ESTIMATED_JERK, STREAM)
+        self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        self.create_subscription(MultiDOFJointTrajectory, topics.TRAJECTORY, self._on_traj,
+                                 LATCHED)
+        self.create_subscription(Float64MultiArray, topics.OPM_ACTIVE, self._on_opm, LATCHED)
+        self.create_subscription(Odometry, topics.ODOMETRY, self._on_odom, STREAM)
+        self.create_subscription(Imu, topics.VEHICLE_IMU, self._on_imu, STREAM)
+        self.create_subscription(TwistStamped, topics.VEHICLE_TWIST, self._on_twist, STREAM)
+        self.create_subscription(JointState, topics.VEHICLE_STEERING, self._on_steering, STREAM)
+        self.create_timer(1.0 / ctl_cfg.rate_hz, self._step)
+        self.create_timer(float(cfg["diagnostics_period"]), self._publish_diagnostics)
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _stamp(self, t: float) -> float:
+        return t if t > 0.0 else self._now()
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def _on_traj(self, msg: MultiDOFJointTrajectory) -> None:
+        try:
+            ref = Reference.from_arrays(**trajectory_arrays(msg),
+                                        speed_scale=self._ctl.cfg.speed_scale)
+        except ValueError as exc:
+            self._last_error = f"ignored trajectory: {exc}"
+            self.get_logger().error(self._last_error)
+            return
+        self._ctl.set_reference(ref)
+        self._trajectories += 1
+        self._new_trajectory = True
+
+    def _on_opm(self, msg: Float64MultiArray) -> None:
+        try:
+            self._ctl.set_opm(opm_from_msg(msg))
+        except ValueError as exc:
+            self._last_error = f"ignored OPM: {exc}"
+            self.get_logger().error(self._last_error)
+
+    def _on_odom(self, msg: Odometry) -> None:
+        t, x, y, yaw, vx = odometry_from_msg(msg)
+        self._est.pose(self._stamp(t), x, y, yaw, vx)
+
+    def _on_imu(self, msg: Imu) -> None:
+        t, a_x, a_y, yaw_rate = imu_from_msg(msg)
+        self._est.imu(self._stamp(t), a_x, a_y, yaw_rate)
+
+    def _on_twist(self, msg: TwistStamped) -> None:
+        t, v = twist_from_msg(msg)
+        self._est.vehicle_speed(self._stamp(t), v)
+
+    def _on_steering(self, msg: JointState) -> None:
+        try:
+            t, angle = steering_from_msg(msg)
+        except ValueError as exc:
+            self._last_error = str(exc)
+            return
+        self._est.steering(self._stamp(t), angle)
+
+    # -- the 50 Hz step -----------------------------------------------------------------------
+    def _step(self) -> None:
+        t = self._now()
+        start = time.perf_counter()
+        est = self._est.estimate(t)
+        if self._new_trajectory:
+            # A stop for stale inputs is latched; one at rest (e.g. at start-up, before the
+            # first CAN feedback and pose arrived) is left for a new trajectory once the
+            # inputs are fresh again, not for ever.
+            self._new_trajectory = False
+            ctl = self._ctl
+            if ctl.mode == Mode.STOPPED and ctl.stop_reason in STALE_STOPS \
+                    and not ctl.stale_reason(est):
+                ctl.resume()
+        out = self._ctl.step(est, t)
+        self._step_us.append((time.perf_counter() - start) * 1e6)
+        self._last_out = out
+        stamp = time_msg(t)
+        self._pub_cmd.publish(command_to_msg(out.steering_angle, out.throttle, out.brake,
+                                             out.accel_request, stamp))
+        self._pub_acc.publish(estimate_accel_msg(est, stamp, self._frame))
+        self._pub_jerk.publish(estimate_jerk_msg(est, stamp, self._frame))
+
+    def _publish_diagnostics(self) -> None:
+        out = self._last_out
+        status = DiagnosticStatus(name="controller: tracking", hardware_id="opm_control")
+        mode = str(out.mode) if out is not None else "starting"
+        if out is not None and out.stop_reason and out.stop_reason != "trajectory_end":
+            status.level = DiagnosticStatus.WARN
+            status.message = f"{mode}: {out.stop_reason}"
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = mode + (f": {out.stop_reason}" if out and out.stop_reason else "")
+        steps = np.array(self._step_us) if self._step_us else np.zeros(1)
+        kv = {"mode": mode, "stop_reason": out.stop_reason if out else "",
+              "trajectories": self._trajectories, "last_error": self._last_error,
+              "step_us_p50": f"{np.percentile(steps, 50):.0f}",
+              "step_us_p99": f"{np.percentile(steps, 99):.0f}"}
+        if out is not None:
+            kv.update({k: f"{v:.4f}" for k, v in out.debug.items()
+                       if isinstance(v, (int, float))})
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in kv.items()]
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._pub_diag.publish(msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run(ControllerNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
