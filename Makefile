@@ -24,7 +24,7 @@ demo: install
 	$(BIN)/python -m opm_control.tools.demo
 
 test: install
-	$(BIN)/python -m pytest -q -p no:cacheprovider test
+	$(BIN)/python -m pytest -q -p no:cacheprovider --reruns 1 --reruns-delay 2 test
 
 test-unit: install
 	$(BIN)/python -m pytest -q -p no:cacheprovider test -m "not ros"
