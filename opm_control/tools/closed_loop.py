@@ -1,0 +1,796 @@
+"""The multi-process closed loop: one drive of the whole stack, every node a process of its own,
+measured against the ground truth.
+
+    from opm_control.tools.closed_loop import run_drive
+    res = run_drive("urban_block.csv", "cautious", timeout_s=300, work_dir="/tmp/drive")
+    res["jerk_compliance_pct"], res["lateral_error_max_m"], res["travel_time_s"]
+
+How a drive is arranged (as test/test_can_nodes.py arranges can_bridge and mock_vehicle):
+
+- A network namespace of its own (opm_control/tools/netns.py, root and iproute2): only a
+  loopback with an IPv4 multicast route. Every node runs inside it
+  (`ip netns exec NS nice -n -10 python -m opm_control.nodes.<name> --ros-args ...`), the CAN
+  bus is python-can udp_multicast on that loopback, DDS stays on it
+  (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST): nothing leaves the machine, nothing of another
+  run gets in. nice -10 for mock_vehicle, can_bridge and controller, for the process and for
+  its session's autogroup (_autogroup_nice): their loops and their 50-100 ms timeouts run
+  ahead of other CPU-bound jobs on a shared machine, and ahead of the planner's solves.
+- The nodes run the opm_control this process imported and, when that is a source checkout,
+  its config/ (an ament prefix in work_dir whose share is the checkout comes first on their
+  AMENT_PREFIX_PATH), not an installed copy that may be older.
+- The nodes: mock_vehicle (initial pose at the start of the route: the planner's smoothed
+  first point and heading), can_bridge (auto_engage), controller, planner (closed false, end
+  stop) and preference (the OPM; restore_last false, its state file in work_dir).
+- The recorder is a thread of the calling process that has entered the namespace (setns acts
+  on the calling thread only) with an rclpy Context of its own: it records the planned
+  trajectory, /sim/ground_truth, /sim/ground_truth_accel, /sim/ground_truth_jerk (at 10 Hz of
+  simulated time: mock_vehicle ground_truth_rate_hz 10), /control/estimated_accel and
+  /control/estimated_jerk (best effort, see _Recorder._subscribe) and /diagnostics.
+- Sequence. No node may join while the car is engaged or about to drive: a participant
+  joining DDS stalled the nodes already running for 50-300 ms (the mock's model loop, the
+  bridge's 50 ms feedback timeout: a disengagement), measured here. So mock_vehicle,
+  controller, planner and preference start at once; the planner has no route_file and waits
+  for /planning/reference_path. ``settle_s`` after they are up the bridge starts (so its
+  auto_engage meets a settled command stream; the controller holds the brake meanwhile); once
+  it has engaged, the car stands for ``calibration_s`` (the estimator learns its IMU biases
+  at standstill, as control/sim.py's start_delay); then the recorder publishes the route's
+  points on /planning/reference_path (latched, its publisher made at the start), the planner
+  plans from where the car stands, the controller drives. (A route with a speed limit below
+  the planner's cap cannot go by a Path, which has none: then the planner gets route_file and
+  the preference node starts last, its OPM being the trigger.) The drive ends when the
+  controller reports mode stopped with stop_reason trajectory_end and the true speed is ~0
+  (or when the car has rested near the end of the route for 3 s), on any other stop, a
+  disengagement, a node's death, or after ``timeout_s``. Everything is then stopped (SIGINT,
+  then SIGKILL), the namespace removed.
+
+Metrics, at 10 Hz of simulated time as the paper (and as control/sim.py samples), over the
+samples from departure (the first with speed > 0.01 m/s) to rest (the first after it with
+speed < 0.005 m/s no more than 2 m before the end; ``end_error_m`` is how far before it,
+negative past it; ``reached_end``: at rest within 2 m of it), both included:
+
+- ``accel_compliance_pct``, ``jerk_compliance_pct``: opm.compliance() of the true a_x, a_y
+  and of the true jerk as the change of the true acceleration over each 0.1 s sample interval
+  (its mean jerk, control/sim.py's ``jerk_pct_truth``); ``jerk_compliance_instant_pct`` with
+  the model's instantaneous jerk (/sim/ground_truth_jerk at the sample instants).
+- ``accel_compliance_estimated_pct``, ``jerk_compliance_estimated_pct``: the same of the
+  controller's estimates (/control/estimated_*), the newest estimate at each sample.
+- ``lateral_error_max_m``, ``lateral_error_rms_m``: the true position of the CG (what
+  /sim/ground_truth carries) from the planned path. The controller tracks the CG on the path
+  (control/lateral.py: e_y is the CG's offset; control/sim.py measures the same), so the path
+  is the trajectory's x, y as the controller reads it (control/reference.py, the Hermite curve
+  through the samples with their headings).
+- ``travel_time_s``: departure to rest, simulated time; ``planned_time_s``: the plan's
+  time_from_start at its end (the controller re-times the plan by config speed_scale, so it
+  can be no shorter than planned_time_s / speed_scale).
+
+Time base of the samples: consecutive ground-truth messages are exactly 20 model steps
+(0.1 s) of simulated time apart, so the sample times are k * 0.1 s (the stamps are the mock's
+wall clock, which jitters by its publishing; a gap of a lost message is detected from the
+stamps and the jerk across it left out, counted in ``sample_gaps``). The estimates are matched
+to a sample by wall-clock stamp (the controller and the mock share the host's clock).
+
+Robustness options: ``imu_noise`` (m/s^2, the IMU accelerometer's white noise instead of
+vehicle.yaml's; the controller's estimator is told, as in control/sim.py), ``mass_factor``
+(the true car's mass and yaw inertia times this; the controller and the bridge keep the
+nominal car): both through YAML copies in work_dir given to mock_vehicle (vehicle_yaml) and the
+controller (controller_config). ``extra_delay`` (actuator dead time): mock_vehicle has no
+such parameter, so run_drive raises Unsupported rather than fake it.
+
+No pytest here; the test (test/test_closed_loop.py) and the bench (bench/closed_loop.py) call
+run_drive.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+import yaml
+
+import opm_control
+
+from .. import topics
+from ..opm import OPM, compliance, load_presets
+from ..paths import config_path
+from .netns import NetNamespace, Unavailable
+
+__all__ = ["run_drive", "write_turn_route", "truncate_route", "Unavailable", "Unsupported",
+           "DriveError", "SAMPLE_HZ"]
+
+#: Evaluation rate, Hz of simulated time (the paper's 10 Hz); mock_vehicle publishes the ground
+#: truth at this rate (model steps divide evenly: 200 Hz / 10).
+SAMPLE_HZ = 10.0
+UDP_GROUP = "239.74.163.3"
+#: The nodes with real-time loops and 50-100 ms timeouts (the 200 Hz model, the 100 Hz bridge,
+#: the 50 Hz controller) run at nice -10, ahead of other CPU-bound jobs of a shared machine;
+#: the planner (an IPOPT solve of 0.1-1 s) and the preference node do not: a solve at the same
+#: priority starved the mock and the bridge past their feedback timeouts (57 ms).
+NICE = ["nice", "-n", "-10"]
+PRIORITY = -10
+REAL_TIME = ("mock_vehicle", "can_bridge", "controller")
+PACKAGE_PARENT = Path(opm_control.__file__).resolve().parent.parent
+DEPART_SPEED = 0.01         # m/s: the car has left
+REST_SPEED = 0.005          # m/s: the car is at rest
+END_RADIUS = 2.0            # m from the end of the path: "at the end"
+TAIL_S = 1.0                # s recorded after the rest
+
+
+class Unsupported(RuntimeError):
+    """The stack cannot do what was asked (e.g. an actuator delay the mock does not have)."""
+
+
+class DriveError(RuntimeError):
+    """The drive could not be set up (a node did not start, no plan, no engagement)."""
+
+
+# -- processes --------------------------------------------------------------------------------
+def _autogroup_nice(pid: int, nice: int) -> int | None:
+    """Give the session of pid (its own: start_new_session) the scheduling weight of nice.
+
+    With CONFIG_SCHED_AUTOGROUP (/proc/sys/kernel/sched_autogroup_enabled = 1) every session
+    is a scheduling group of its own, and a process's nice value only ranks it inside its
+    group: `nice -n -10` alone does nothing against another session's CPU hog (measured here:
+    a qemu at 130 % CPU starved the nice -10 mock past its 50 ms command timeout). The group's
+    own nice (/proc/<pid>/autogroup) ranks it against the others. Returns the nice set, or
+    None where there are no autogroups or it may not be set."""
+    try:
+        if Path("/proc/sys/kernel/sched_autogroup_enabled").read_text().strip() != "1":
+            return None
+        Path(f"/proc/{pid}/autogroup").write_text(f"{nice}\n")
+        return nice
+    except OSError:
+        return None
+
+
+class _Proc:
+    def __init__(self, name: str, args: list[str], env: dict, log_dir: Path,
+                 priority: int | None = None):
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                     cwd=str(log_dir), start_new_session=True)
+        self.autogroup_nice: int | None = None
+        if priority is not None:
+            self.autogroup_nice = _autogroup_nice(self.proc.pid, priority)
+
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def tail(self, n: int = 2500) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-n:]
+        except OSError:
+            return ""
+
+    def interrupt(self) -> None:
+        if self.alive():
+            try:
+                os.killpg(self.proc.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+
+    def kill(self) -> None:
+        if self.alive():
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            pass
+        self._log.close()
+
+
+def _stop_all(procs: Sequence[_Proc], grace_s: float = 8.0) -> None:
+    """SIGINT to every node at once (as Ctrl-C on a launch), SIGKILL what is left after
+    grace_s."""
+    for p in reversed(procs):
+        p.interrupt()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.proc.wait(max(deadline - time.monotonic(), 0.05))
+        except subprocess.TimeoutExpired:
+            pass
+    for p in procs:
+        p.kill()
+
+
+# -- the recorder: a ROS client in a thread inside the namespace --------------------------------
+class _Recorder:
+    def __init__(self, ns: NetNamespace, domain_id: int):
+        self.ns = ns
+        self.domain_id = domain_id
+        self.lock = threading.Lock()
+        self.trajectories: list[tuple[float, dict]] = []      # (monotonic, arrays)
+        self.truth: list[tuple] = []       # (stamp, x, y, yaw, vx, vy, r)
+        self.accel: dict[int, tuple] = {}  # stamp ns -> (a_x, a_y)
+        self.jerk: dict[int, tuple] = {}
+        self.est_accel: list[tuple] = []   # (stamp, a_x, a_y)
+        self.est_jerk: list[tuple] = []
+        self.diag: dict[str, dict[str, str]] = {}
+        self.events: list[tuple[float, str, str]] = []   # (monotonic, status, message) changes
+        self._calls: queue.Queue = queue.Queue()
+        self._ready = threading.Event()
+        self._running = True
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._main, name="closed-loop-recorder",
+                                        daemon=True)
+        self._thread.start()
+        if not self._ready.wait(60):
+            raise DriveError("the recorder did not start within 60 s")
+        if self._error is not None:
+            raise DriveError(f"the recorder did not start: {self._error!r}")
+
+    def _main(self) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        try:
+            self.ns.enter_thread()
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), PRIORITY)
+            except OSError:
+                pass
+            self.ctx = Context()
+            rclpy.init(context=self.ctx, domain_id=self.domain_id)
+            self.node = rclpy.create_node(f"opm_closed_loop_{os.getpid()}", context=self.ctx)
+            self.executor = SingleThreadedExecutor(context=self.ctx)
+            self.executor.add_node(self.node)
+            self._subscribe()
+        except BaseException as exc:
+            self._error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            while self._running:
+                while not self._calls.empty():
+                    fn, done = self._calls.get()
+                    try:
+                        done.set_result(fn())
+                    except BaseException as exc:  # handed to the caller
+                        done.set_exception(exc)
+                self.executor.spin_once(timeout_sec=0.02)
+        finally:
+            self.node.destroy_node()
+            self.executor.shutdown()
+            rclpy.shutdown(context=self.ctx)
+
+    def _subscribe(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import AccelStamped
+        from nav_msgs.msg import Odometry
+        from nav_msgs.msg import Path as PathMsg
+        from trajectory_msgs.msg import MultiDOFJointTrajectory
+
+        from ..ros.convert import quaternion_to_yaw, time_from_msg, trajectory_arrays
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from ..ros.qos import LATCHED
+        # Best effort: this process is not one of the prioritised nodes, and a reliable
+        # reader that falls behind can hold up the nodes' reliable writers (Fast DDS blocks
+        # a full writer history up to max_blocking_time, 100 ms); with reliable readers here
+        # about half the drives ended in a stale-input stop on this shared machine, with best
+        # effort none of the next ones did. A sample lost shows as a gap (sample_gaps).
+        SAMPLES = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
+                             reliability=ReliabilityPolicy.BEST_EFFORT)
+        n = self.node
+
+        def ns_of(stamp) -> int:
+            return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+        def on_traj(msg):
+            try:
+                cols = trajectory_arrays(msg)
+            except ValueError:
+                return
+            with self.lock:
+                self.trajectories.append((time.monotonic(), cols))
+
+        def on_truth(m):
+            p, tw = m.pose.pose, m.twist.twist
+            self.truth.append((ns_of(m.header.stamp), p.position.x, p.position.y,
+                               quaternion_to_yaw(p.orientation), tw.linear.x, tw.linear.y,
+                               tw.angular.z))
+
+        def on_diag(msg):
+            now = time.monotonic()
+            with self.lock:
+                for s in msg.status:
+                    d = {kv.key: kv.value for kv in s.values}
+                    d["_message"] = s.message
+                    old = self.diag.get(s.name, {}).get("_message")
+                    self.diag[s.name] = d
+                    if old != s.message:
+                        self.events.append((now, s.name, s.message))
+
+        n.create_subscription(MultiDOFJointTrajectory, topics.TRAJECTORY, on_traj, LATCHED)
+        n.create_subscription(Odometry, topics.GROUND_TRUTH, on_truth, SAMPLES)
+        n.create_subscription(AccelStamped, topics.GROUND_TRUTH_ACCEL, lambda m: self.accel.
+                              __setitem__(ns_of(m.header.stamp), (m.accel.linear.x,
+                                                                  m.accel.linear.y)), SAMPLES)
+        n.create_subscription(AccelStamped, topics.GROUND_TRUTH_JERK, lambda m: self.jerk.
+                              __setitem__(ns_of(m.header.stamp), (m.accel.linear.x,
+                                                                  m.accel.linear.y)), SAMPLES)
+        n.create_subscription(AccelStamped, topics.ESTIMATED_ACCEL, lambda m: self.est_accel.
+                              append((time_from_msg(m.header.stamp), m.accel.linear.x,
+                                      m.accel.linear.y)), SAMPLES)
+        n.create_subscription(AccelStamped, topics.ESTIMATED_JERK, lambda m: self.est_jerk.
+                              append((time_from_msg(m.header.stamp), m.accel.linear.x,
+                                      m.accel.linear.y)), SAMPLES)
+        n.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diag, 50)
+        # made now, not when the drive starts: a new endpoint then is discovery work for
+        # every node at the moment that matters
+        self._path_pub = n.create_publisher(PathMsg, topics.REFERENCE_PATH, LATCHED)
+
+    def run(self, fn, timeout: float = 15.0):
+        """fn() in the recorder's thread (its sockets belong to the namespace)."""
+        done: Future = Future()
+        self._calls.put((fn, done))
+        return done.result(timeout)
+
+    def publish_route(self, x: np.ndarray, y: np.ndarray) -> None:
+        from ..ros.convert import xy_to_path
+        yaw = np.arctan2(np.diff(y, append=2 * y[-1] - y[-2]),
+                         np.diff(x, append=2 * x[-1] - x[-2]))
+        self.run(lambda: self._path_pub.publish(xy_to_path(
+            x, y, yaw, self.node.get_clock().now().to_msg(), "map")))
+
+    def status(self, name: str) -> dict[str, str]:
+        with self.lock:
+            return dict(self.diag.get(name, {}))
+
+    def close(self) -> None:
+        self._running = False
+        self._thread.join(timeout=15)
+
+
+# -- inputs -----------------------------------------------------------------------------------
+def _config(name: str) -> Path:
+    """A file under config/ as the nodes will read it (see _checkout_prefix)."""
+    if (PACKAGE_PARENT / "package.xml").is_file() and (PACKAGE_PARENT / "config").is_dir():
+        return PACKAGE_PARENT / "config" / name
+    return config_path(name)
+
+
+def _resolve_opm(opm) -> tuple[OPM, str]:
+    """(the OPM, the preset name or 'custom')."""
+    if isinstance(opm, str):
+        presets = load_presets(_config("opm_presets.yaml"))
+        if opm not in presets:
+            raise ValueError(f"unknown preset {opm!r} (presets: {', '.join(sorted(presets))})")
+        return presets[opm].opm, opm
+    if isinstance(opm, OPM):
+        return opm, "custom"
+    if isinstance(opm, Mapping):
+        return OPM.create(**opm), "custom"
+    return OPM.from_sequence(list(opm)), "custom"
+
+
+def _route_path(route_file: str | os.PathLike) -> Path:
+    path = Path(route_file)
+    if not path.is_absolute() and not path.exists():
+        path = _config("routes") / path
+    if not path.is_file():
+        raise FileNotFoundError(f"route file {route_file}: not found (relative names are under "
+                                f"{_config('routes')})")
+    return path.resolve()
+
+
+def _route_points(path: Path) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The route's points, and whether the planner may take them on /planning/reference_path
+    (a Path carries no speed limits: only when none is below the planner's cap v_max_kmh)."""
+    from ..planning.route import load_route_csv
+    x, y, lim = load_route_csv(path)
+    doc = yaml.safe_load(_config("params.yaml").read_text(encoding="utf-8"))
+    v_max = float(doc["planner"]["ros__parameters"]["v_max_kmh"]) / 3.6
+    return x, y, lim is None or bool(np.all(lim >= v_max - 1e-9))
+
+
+def _start_pose(path: Path) -> tuple[float, float, float]:
+    """The smoothed route's first point and heading: where the planner's path starts."""
+    from ..planning.route import Route
+    route = Route.from_csv(path, closed=False)
+    return float(route.x[0]), float(route.y[0]), float(route.heading[0])
+
+
+def _write_variant(src: Path, dst: Path, edits: Callable[[dict], None]) -> Path:
+    """A copy of the YAML file src with edits applied (comments are not kept)."""
+    doc = yaml.safe_load(src.read_text(encoding="utf-8"))
+    edits(doc)
+    dst.write_text("# written by opm_control.tools.closed_loop from "
+                   f"{src}\n" + yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    return dst
+
+
+def _env(work: Path, domain_id: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_LOG_DIR"] = str(work / "ros_log")
+    env["ROS_HOME"] = str(work / "ros_home")
+    env["PYTHONDONTWRITEBYTECODE"] = "1"
+    env["PYTHONUNBUFFERED"] = "1"
+    # the nodes run the same opm_control as this process imported
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(PACKAGE_PARENT), *[p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]])
+    prefixes = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    if sys.prefix not in prefixes:
+        prefixes.insert(0, sys.prefix)
+    checkout = _checkout_prefix(work)
+    if checkout is not None:
+        prefixes.insert(0, str(checkout))
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join(prefixes)
+    return env
+
+
+def _checkout_prefix(work: Path) -> Path | None:
+    """An ament prefix in work whose opm_control share is this source checkout, or None when
+    opm_control was not imported from a checkout.
+
+    The nodes run the code this process imported (PYTHONPATH); without this they would read
+    config/ from the share directory of the first prefix on AMENT_PREFIX_PATH, an installed
+    copy that may be older than the checkout's code (until `make install`)."""
+    if not ((PACKAGE_PARENT / "package.xml").is_file() and (PACKAGE_PARENT / "config").is_dir()):
+        return None
+    prefix = work / "ament_prefix"
+    index = prefix / "share" / "ament_index" / "resource_index" / "packages"
+    index.mkdir(parents=True, exist_ok=True)
+    (index / "opm_control").touch()
+    share = prefix / "share" / "opm_control"
+    if not share.is_symlink():
+        share.symlink_to(PACKAGE_PARENT, target_is_directory=True)
+    return prefix
+
+
+def write_turn_route(path: str | os.PathLike, straight_m: float = 60.0, radius_m: float = 30.0,
+                     clothoid_m: float = 10.0, angle_deg: float = 90.0,
+                     spacing_m: float = 1.0) -> Path:
+    """A short route CSV: a straight, a turn (clothoid - arc - clothoid, positive left) and a
+    straight again (the defaults: 177 m, a 90 degree left turn of radius 30 m)."""
+    from ..planning import routes
+    pieces = (routes.straight(straight_m) + routes.turn(angle_deg, radius_m, clothoid_m)
+              + routes.straight(straight_m))
+    pts = routes.sample(routes.integrate(pieces), spacing_m)
+    path = Path(path)
+    lines = [f"# {straight_m:g} m, {angle_deg:g} deg turn of R {radius_m:g} m "
+             f"({clothoid_m:g} m clothoids), {straight_m:g} m; opm_control.tools.closed_loop",
+             "# x_m,y_m"]
+    lines += [f"{x:.4f},{y:.4f}" for x, y in zip(pts["x"], pts["y"])]
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def truncate_route(src: str | os.PathLike, dst: str | os.PathLike, length_m: float) -> Path:
+    """The first length_m of a route CSV (by the chords of its points), speed limits kept."""
+    from ..planning.route import load_route_csv
+    x, y, lim = load_route_csv(_route_path(src))
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    n = int(np.searchsorted(s, length_m, side="right"))
+    rows = [f"{a:.4f},{b:.4f}" + ("" if lim is None else f",{c:.4f}")
+            for a, b, c in zip(x[:n], y[:n], lim[:n] if lim is not None else x[:n])]
+    dst = Path(dst)
+    dst.write_text(f"# the first {s[n - 1]:.0f} m of {Path(src).name}\n" + "\n".join(rows)
+                   + "\n", encoding="utf-8")
+    return dst
+
+
+# -- metrics ----------------------------------------------------------------------------------
+def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
+    from ..control.reference import Reference
+    dt = 1.0 / SAMPLE_HZ
+    truth = sorted(rec.truth)
+    if len(truth) < 3:
+        raise DriveError("no ground truth recorded")
+    tr = np.array(truth, dtype=float)
+    stamp_ns = np.array([t[0] for t in truth], dtype=np.int64)
+    wall = stamp_ns * 1e-9
+    x, y, vx, vy = tr[:, 1], tr[:, 2], tr[:, 4], tr[:, 5]
+    speed = np.hypot(vx, vy)
+    # simulated time: consecutive messages are dt apart; a lost message shows as a stamp gap
+    gaps = np.diff(wall) > 1.6 * dt
+    steps = np.concatenate([[0], np.cumsum(np.where(gaps, np.maximum(np.round(np.diff(wall) / dt),
+                                                                      1), 1))])
+    t_sim = steps * dt
+    ax = np.array([rec.accel.get(int(k), (math.nan, math.nan))[0] for k in stamp_ns])
+    ay = np.array([rec.accel.get(int(k), (math.nan, math.nan))[1] for k in stamp_ns])
+    jxi = np.array([rec.jerk.get(int(k), (math.nan, math.nan))[0] for k in stamp_ns])
+    jyi = np.array([rec.jerk.get(int(k), (math.nan, math.nan))[1] for k in stamp_ns])
+
+    geo = Reference.from_arrays(**cols)
+    s = np.empty(len(x))
+    e_y = np.empty(len(x))
+    hint = None
+    for i in range(len(x)):
+        p = geo.project(float(x[i]), float(y[i]), hint, window=40)
+        hint = p.index
+        s[i], e_y[i] = p.s, p.e_y
+    after = wall >= t_traj_wall - 0.5
+    moving = np.nonzero(after & (speed > DEPART_SPEED))[0]
+    out: dict = {"samples_recorded": int(len(x)), "sample_gaps": int(np.sum(gaps))}
+    if len(moving) == 0:
+        out.update(departed=False, reached_end=False)
+        return out
+    i0 = int(moving[0])
+    rest = np.nonzero((np.arange(len(x)) > i0) & (speed < REST_SPEED)
+                      & (s > geo.s_end - END_RADIUS))[0]
+    i1 = int(rest[0]) if len(rest) else len(x) - 1
+    w = slice(i0, i1 + 1)
+    # mean jerk over each sample interval (the change of the true acceleration), not across
+    # a gap
+    jx = np.full(len(x), math.nan)
+    jy = np.full(len(x), math.nan)
+    d_t = np.diff(t_sim)
+    jx[1:] = np.diff(ax) / d_t
+    jy[1:] = np.diff(ay) / d_t
+    ok = np.ones(len(x), bool)
+    ok[1:] = ~gaps
+    jw = np.arange(len(x))[w][ok[w]]
+
+    # estimates: the newest at each sample's wall stamp
+    ea = np.array(sorted(rec.est_accel)) if rec.est_accel else np.zeros((0, 3))
+    ej = np.array(sorted(rec.est_jerk)) if rec.est_jerk else np.zeros((0, 3))
+
+    def newest(table, t):
+        if len(table) == 0:
+            return np.full((len(t), 2), math.nan)
+        k = np.clip(np.searchsorted(table[:, 0], t, side="right") - 1, 0, len(table) - 1)
+        return table[k, 1:3]
+    est_a = newest(ea, wall[w])
+    est_j = newest(ej, wall[w])
+
+    c_true = compliance(opm, ax[w], ay[w])
+    c_jerk = compliance(opm, ax[jw], ay[jw], jx[jw], jy[jw])
+    c_inst = compliance(opm, ax[w], ay[w], jxi[w], jyi[w])
+    c_est = compliance(opm, est_a[:, 0], est_a[:, 1], est_j[:, 0], est_j[:, 1])
+    ey = e_y[w]
+    rested = len(rest) > 0
+    out.update({
+        "departed": True,
+        "reached_end": bool(rested and abs(geo.s_end - s[i1]) <= END_RADIUS),
+        "travel_time_s": float(t_sim[i1] - t_sim[i0]) if rested else math.nan,
+        "samples": int(i1 - i0 + 1),
+        "accel_compliance_pct": 100.0 * c_true.accel_fraction,
+        "jerk_compliance_pct": 100.0 * c_jerk.jerk_fraction,
+        "jerk_compliance_instant_pct": 100.0 * c_inst.jerk_fraction,
+        "accel_compliance_estimated_pct": 100.0 * c_est.accel_fraction,
+        "jerk_compliance_estimated_pct": 100.0 * c_est.jerk_fraction,
+        "lateral_error_max_m": float(np.max(np.abs(ey))),
+        "lateral_error_rms_m": float(np.sqrt(np.mean(ey ** 2))),
+        "end_error_m": float(geo.s_end - s[i1]),
+        "max_a_x": float(np.nanmax(ax[w])), "min_a_x": float(np.nanmin(ax[w])),
+        "max_abs_a_y": float(np.nanmax(np.abs(ay[w]))),
+        "max_abs_j_x": float(np.nanmax(np.abs(jx[jw]))) if len(jw) else math.nan,
+        "max_abs_j_y": float(np.nanmax(np.abs(jy[jw]))) if len(jw) else math.nan,
+        "max_abs_j_x_instant": float(np.nanmax(np.abs(jxi[w]))),
+        "max_abs_j_y_instant": float(np.nanmax(np.abs(jyi[w]))),
+        "max_speed_mps": float(np.max(speed[w])),
+    })
+    # where the jerk left the OPM (for the report): sample times and values
+    jx_lim, jy_lim = opm.j_x_max, opm.j_y_max
+    bad = [i for i in jw if abs(jx[i]) > jx_lim or abs(jy[i]) > jy_lim]
+    out["jerk_violations"] = [
+        {"t_s": round(float(t_sim[i] - t_sim[i0]), 2), "s_m": round(float(s[i]), 1),
+         "v_mps": round(float(speed[i]), 2), "j_x": round(float(jx[i]), 3),
+         "j_y": round(float(jy[i]), 3)} for i in bad[:20]]
+    out["_series"] = {"t_sim": t_sim - t_sim[i0], "wall": wall, "x": x, "y": y, "speed": speed,
+                      "s": s, "e_y": e_y, "a_x": ax, "a_y": ay, "j_x": jx, "j_y": jy,
+                      "j_x_inst": jxi, "j_y_inst": jyi, "i0": np.array(i0),
+                      "i1": np.array(i1), "est_a": ea, "est_j": ej}
+    return out
+
+
+# -- the drive --------------------------------------------------------------------------------
+def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = None,
+              mass_factor: float | None = None, extra_delay: float | None = None,
+              timeout_s: float, work_dir: str | os.PathLike, name: str | None = None,
+              calibration_s: float = 2.0, settle_s: float = 2.0,
+              start_timeout_s: float = 90.0,
+              log: Callable[[str], None] | None = None) -> dict:
+    """Drive route_file under opm (a preset name, an OPM, five values in FIELDS order or a
+    mapping of them) with every node a separate process; return the metrics (module doc).
+
+    timeout_s: wall-clock seconds the drive may take from the plan's arrival to rest.
+    Raises Unavailable (no network namespace here), Unsupported (extra_delay: the mock has
+    no actuator dead time), DriveError (the stack did not come up: no engagement, no plan, a
+    node died before the drive); a drive that starts but does not end well returns its
+    metrics with ``outcome`` saying why."""
+    say = log or (lambda _m: None)
+    if extra_delay:
+        raise Unsupported("extra actuator delay: mock_vehicle has no dead-time parameter "
+                          "(vehicle.yaml models first-order lags only)")
+    the_opm, preset_name = _resolve_opm(opm)
+    route = _route_path(route_file)
+    work = Path(work_dir).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    x0, y0, yaw0 = _start_pose(route)
+    domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"     # the recorder's DDS too
+    env = _env(work, domain_id)
+    bus = {"interface": "udp_multicast", "channel": UDP_GROUP}
+
+    mock_params = dict(bus, initial_x=x0, initial_y=y0, initial_yaw=yaw0,
+                       ground_truth_rate_hz=SAMPLE_HZ, diagnostics_period=0.5)
+    ctl_params: dict = {"diagnostics_period": 0.2}
+    if imu_noise is not None or (mass_factor is not None and mass_factor != 1.0):
+        def vehicle_edits(doc):
+            if imu_noise is not None:
+                doc["sensors"]["imu"]["accel_noise_std_mps2"] = float(imu_noise)
+            if mass_factor is not None:
+                ch = doc["chassis"]
+                ch["mass_kg"] = float(ch["mass_kg"]) * float(mass_factor)
+                ch["yaw_inertia_kgm2"] = float(ch["yaw_inertia_kgm2"]) * float(mass_factor)
+        mock_params["vehicle_yaml"] = str(_write_variant(
+            _config("vehicle.yaml"), work / "vehicle_true.yaml", vehicle_edits))
+    if imu_noise is not None:
+        def controller_edits(doc):    # the estimator knows its sensor (as control/sim.py)
+            doc["estimator"]["accel_noise_mps2"] = max(float(imu_noise), 1e-3)
+        ctl_params["controller_config"] = str(_write_variant(
+            _config("controller.yaml"), work / "controller.yaml", controller_edits))
+    bridge_params = dict(bus, auto_engage="true", diagnostics_period=0.5,
+                         initial_preset=preset_name if preset_name != "custom" else "road_test")
+    route_x, route_y, by_path = _route_points(route)
+    planner_params = {"route_file": "" if by_path else str(route), "closed": "false",
+                      "end": "stop", "diagnostics_period": 0.5}
+    pref_params: dict = {"preset": preset_name, "restore_last": "false",
+                         "state_file": str(work / "preference.yaml")}
+    if preset_name == "custom":
+        pref_params.update(the_opm.as_dict())
+
+    result: dict = {"name": name or f"{route.stem}-{preset_name}", "route": route.name,
+                    "opm": the_opm.as_dict(), "preset": preset_name,
+                    "imu_noise": imu_noise, "mass_factor": mass_factor,
+                    "extra_delay": extra_delay, "work_dir": str(work)}
+
+    t_begin = time.monotonic()
+    ns = NetNamespace.create(prefix="opm_cl_")
+    result["netns"] = ns.name
+    procs: list[_Proc] = []
+    rec: _Recorder | None = None
+
+    def start(node: str, params: dict) -> _Proc:
+        args = ns.exec_prefix + (NICE if node in REAL_TIME else []) + [
+            sys.executable, "-m", f"opm_control.nodes.{node}", "--ros-args"]
+        for k, v in params.items():
+            args += ["-p", f"{k}:={v if v != '' else repr('')}"]   # YAML '': empty string
+        p = _Proc(node, args, env, work, PRIORITY if node in REAL_TIME else None)
+        procs.append(p)
+        return p
+
+    def check_alive(what: str) -> None:
+        dead = [p for p in procs if not p.alive()]
+        if dead:
+            raise DriveError(f"{', '.join(p.name for p in dead)} exited while waiting for "
+                             f"{what}:\n" + "\n".join(f"--- {p.name} ---\n{p.tail()}"
+                                                      for p in dead))
+
+    def wait(cond: Callable[[], bool], timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if cond():
+                return
+            check_alive(what)
+            time.sleep(0.05)
+        raise DriveError(f"timed out after {timeout:.0f} s waiting for {what}\n" + "\n".join(
+            f"--- {p.name} ---\n{p.tail(1500)}" for p in procs))
+
+    def planner_says(what: str) -> Callable[[], bool]:
+        return lambda: what in rec.status("planner: velocity profile").get("_message", "")
+
+    try:
+        rec = _Recorder(ns, domain_id)
+        start("mock_vehicle", mock_params)
+        start("controller", ctl_params)
+        start("planner", planner_params)
+        if by_path:
+            start("preference", pref_params)
+        say(f"[{result['name']}] nodes starting in {ns.name}")
+        wait(lambda: bool(rec.status("mock_vehicle: sim")) and bool(
+            rec.status("controller: tracking")), start_timeout_s,
+            "mock_vehicle and controller to come up")
+        wait(planner_says("waiting for a route" if by_path else "waiting for the OPM"),
+             start_timeout_s, "the planner to come up" + (" with the OPM" if by_path else ""))
+        # the bridge last: its auto_engage then meets a settled command stream (a controller
+        # still starting up has gaps of 100-300 ms: the bridge's command_stale, latched)
+        time.sleep(settle_s)
+        start("can_bridge", bridge_params)
+        wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
+             start_timeout_s, "the bridge to engage (auto_engage)")
+        t_engaged = time.monotonic()
+        result["startup_s"] = round(time.monotonic() - t_begin, 1)
+        say(f"[{result['name']}] engaged after {result['startup_s']} s; OPM {the_opm}")
+        time.sleep(max(calibration_s - (time.monotonic() - t_engaged), 0.0))
+        if by_path:
+            rec.publish_route(route_x, route_y)
+        else:
+            start("preference", pref_params)
+        wait(lambda: bool(rec.trajectories), start_timeout_s, "the planned trajectory")
+        t_traj, cols = rec.trajectories[0]
+        t_traj_wall = time.time() - (time.monotonic() - t_traj)
+        planned = float(cols["t"][-1] - cols["t"][0])
+        result["planned_time_s"] = planned
+        say(f"[{result['name']}] planned {planned:.1f} s; driving")
+
+        outcome = "timeout"
+        rest_since = None
+        tracked = False         # the controller has reported tracking since the plan came
+        deadline = t_traj + timeout_s
+        while time.monotonic() < deadline:
+            dead = [p.name for p in procs if not p.alive()]
+            if dead:
+                outcome = f"died: {', '.join(dead)}"
+                break
+            ctl = rec.status("controller: tracking")
+            safety = rec.status("can_bridge: safety")
+            if safety.get("state") not in (None, "engaged"):
+                outcome = f"bridge {safety.get('state')}: {safety.get('reason', '')}"
+                break
+            mode, reason = ctl.get("mode"), ctl.get("stop_reason", "")
+            tracked = tracked or mode == "tracking"
+            # (a status from before the plan may still show a start-up stop: judge the
+            # controller once it has tracked, or when it has not begun after 5 s)
+            if (tracked or time.monotonic() - t_traj > 5.0) and \
+                    mode in ("stopping", "stopped") and reason != "trajectory_end":
+                outcome = f"controller {mode}: {reason}"
+                break
+            v = math.hypot(rec.truth[-1][4], rec.truth[-1][5]) if rec.truth else math.inf
+            if v < REST_SPEED and time.monotonic() - t_traj > 3.0:
+                rest_since = rest_since or time.monotonic()
+            else:
+                rest_since = None
+            if rest_since is not None and tracked and mode == "stopped" \
+                    and reason == "trajectory_end":
+                outcome = "rest_at_end"
+                break
+            if rest_since is not None and tracked and time.monotonic() - rest_since > 3.0 \
+                    and mode not in ("tracking", None):
+                outcome = f"at rest, controller {mode} {reason}".strip()
+                break
+            time.sleep(0.05)
+        time.sleep(TAIL_S)
+        result["outcome"] = outcome
+        result["drive_wall_s"] = round(time.monotonic() - t_traj, 1)
+        sim = rec.status("mock_vehicle: sim")
+        tx = rec.status("can_bridge: tx")
+        ctl = rec.status("controller: tracking")
+        result["trajectories"] = len(rec.trajectories)
+        result["controller_mode"] = ctl.get("mode")
+        result["stop_reason"] = ctl.get("stop_reason")
+        result["sim_overruns"] = int(float(sim.get("overruns", "nan"))) \
+            if sim.get("overruns") not in (None, "nan") else None
+        result["controller_step_us_p99"] = ctl.get("step_us_p99")
+        result["bridge_jitter_p99_ms"] = tx.get("jitter_p99_ms")
+        result["events"] = [f"{t - t_traj:+.1f}s {n}: {m}" for t, n, m in rec.events
+                            if n.startswith(("controller", "can_bridge: safety"))][-20:]
+        metrics = _metrics(rec, the_opm, cols, t_traj_wall)
+        series = metrics.pop("_series", None)
+        result.update(metrics)
+        if result.get("reached_end") and outcome != "rest_at_end" \
+                and not outcome.startswith("at rest"):
+            result["reached_end"] = False
+        if series is not None:
+            np.savez_compressed(work / "samples.npz", **series,
+                                **{f"plan_{k}": v for k, v in cols.items()})
+    finally:
+        _stop_all(procs)
+        if rec is not None:
+            rec.close()
+        ns.remove()
+        result["pids"] = [p.proc.pid for p in procs]
+        result["wall_s"] = round(time.monotonic() - t_begin, 1)
+    (work / "result.json").write_text(json.dumps(result, indent=1, default=str) + "\n")
+    return result
