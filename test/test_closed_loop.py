@@ -26,10 +26,10 @@ MIN_JERK_PCT = 99.0
 MAX_LATERAL_M = 0.05
 
 
-@pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    """One real-time drive, shared by the assertions below."""
-    tmp = tmp_path_factory.mktemp("closed_loop")
+@pytest.fixture
+def drive(tmp_path):
+    """One real-time drive per test (so that make test's retry drives again)."""
+    tmp = tmp_path
     route = write_turn_route(tmp / "turn_177m.csv")
     try:
         res = run_drive(route, OPM, timeout_s=75.0, work_dir=tmp / "drive",
