@@ -19,12 +19,16 @@ export PYTHONDONTWRITEBYTECODE := 1
 
 SOURCES := setup.py setup.cfg package.xml $(shell find opm_control config launch resource -type f ! -name '*.pyc' 2>/dev/null)
 
-.PHONY: demo test test-unit test-ros venv install lock clean
+.PHONY: demo test test-closed-loop test-unit test-ros venv install lock clean
 demo: install
 	$(BIN)/python -m opm_control.tools.demo
 
 test: install
-	$(BIN)/python -m pytest -q -p no:cacheprovider --reruns 1 --reruns-delay 2 test
+	$(BIN)/python -m pytest -q -p no:cacheprovider --reruns 1 --reruns-delay 2 -m "not realtime" test
+
+# The real-time closed-loop drive (five node processes); needs an otherwise idle machine.
+test-closed-loop: install
+	$(BIN)/python -m pytest -q -s -p no:cacheprovider test/test_closed_loop.py
 
 test-unit: install
 	$(BIN)/python -m pytest -q -p no:cacheprovider test -m "not ros"

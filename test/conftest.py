@@ -29,6 +29,8 @@ if sys.prefix not in _prefixes:
 def pytest_configure(config):
     config.addinivalue_line("markers", "ros: starts ROS nodes as separate processes")
     config.addinivalue_line("markers", "slow: takes more than a few seconds")
+    config.addinivalue_line("markers", "realtime: a real-time multi-process drive, sensitive to "
+                                       "CPU load (make test-closed-loop)")
 
 
 @pytest.fixture(scope="session")

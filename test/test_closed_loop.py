@@ -16,7 +16,10 @@ import pytest
 
 from opm_control.tools.closed_loop import Unavailable, run_drive, write_turn_route
 
-pytestmark = pytest.mark.ros
+# A real-time drive of five processes: on a machine shared with other CPU-bound work its 50 ms
+# CAN deadlines slip (seen as feedback_timeout or a larger lateral error). `make test` leaves it
+# out until the drive runs on simulated time; `make test-closed-loop` runs it (issue 6).
+pytestmark = [pytest.mark.ros, pytest.mark.realtime]
 
 OPM = "aggressive"
 #: The acceptance figures of issue 6 (the paper: 88.3 % / 81.4 % jerk compliance, lateral
