@@ -109,6 +109,9 @@ envs+=("${extra_env[@]}")
   (( shell )) || { printf 'exec'; printf ' %q' "${cmd[@]}"; echo; }
 } >"$io/cmd.sh"
 echo "$VCAN_IFACE" >"$io/iface"
+# The guest puts tmpfs on /tmp, /run, /var/tmp and /dev/shm; a checkout below one of them is
+# carried over those mounts (init reads this file).
+echo "$REPO" >"$io/checkout"
 
 # --- native: vcan0 is on this host ---------------------------------------------------------------
 if [[ $mode == native ]]; then
