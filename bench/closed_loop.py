@@ -14,7 +14,8 @@ cautious (the whole 5 km would take 7 min alone). --quick: the 177 m route of th
 on the urban block under cautious (on the short route under aggressive with --quick): IMU
 noise 0.2 m/s^2, a 20 % heavier car (the mock's vehicle_yaml; the controller keeps the
 nominal car), and 50 ms extra actuator delay, which mock_vehicle does not support: reported
-as such, not run.
+as such, not run. A drive that never left the start (a stale-input stop or a disengagement
+before the car moved) is tried again (--retries, default 1); its failed attempts are listed.
 
 The paper's figures (Bae et al. 2019): jerk compliance 88.3 % (cautious, OPM #1) and 81.4 %
 (aggressive, OPM #2) in simulation, lateral error below 5 cm. Needs root and `ip netns`;
@@ -46,7 +47,7 @@ KEYS = ("name", "route", "opm", "travel_time_s", "planned_time_s", "accel_compli
 EXTRA = ("outcome", "preset", "imu_noise", "mass_factor", "extra_delay", "samples",
          "jerk_compliance_instant_pct", "accel_compliance_estimated_pct", "end_error_m",
          "max_abs_j_x", "max_abs_j_y", "sim_overruns", "sample_gaps", "jerk_violations",
-         "wall_s", "warning", "supported", "reason")
+         "wall_s", "attempts", "failed_attempts", "supported", "reason")
 
 
 def runs(args, work: Path) -> list[dict]:
@@ -72,20 +73,33 @@ def runs(args, work: Path) -> list[dict]:
     return plan
 
 
-def drive(spec: dict, work: Path, log) -> dict:
+def drive(spec: dict, work: Path, log, retries: int) -> dict:
+    """One run; a drive that never left the start (a stop or a disengagement before the car
+    moved: see the report of the attempt) is tried again, up to retries times, and every
+    failed attempt is listed in the run's failed_attempts."""
     spec = dict(spec)
     name = spec.pop("name")
     route = spec.pop("route")
     route_name = Path(route).name
-    try:
-        res = run_drive(route, spec.pop("opm"), timeout_s=400.0, work_dir=work / name,
-                        name=name, log=log, **spec)
-    except Unsupported as exc:
-        return {"name": name, "route": route_name, "supported": False, "reason": str(exc),
-                **{k: spec.get(k) for k in ("imu_noise", "mass_factor", "extra_delay")}}
-    except DriveError as exc:
-        return {"name": name, "route": route_name, "outcome": f"setup failed: {exc}"[:2000]}
-    res["route"] = route_name
+    opm = spec.pop("opm")
+    failed: list[str] = []
+    for attempt in range(retries + 1):
+        try:
+            res = run_drive(route, opm, timeout_s=400.0, work_dir=work / f"{name}.{attempt}",
+                            name=name, log=log, **spec)
+        except Unsupported as exc:
+            return {"name": name, "route": route_name, "supported": False, "reason": str(exc),
+                    **{k: spec.get(k) for k in ("imu_noise", "mass_factor", "extra_delay")}}
+        except DriveError as exc:
+            res = {"name": name, "route": route_name, "outcome": f"setup failed: {exc}"[:2000],
+                   "departed": False}
+        res["route"] = route_name
+        res["attempts"] = attempt + 1
+        res["failed_attempts"] = list(failed)
+        if res.get("departed") or attempt == retries:
+            return res
+        failed.append(str(res.get("outcome")))
+        log(f"[{name}] did not leave the start ({res.get('outcome')}); again")
     return res
 
 
@@ -105,7 +119,7 @@ def _f(v, fmt: str) -> str:
 
 
 def table(results: list[dict]) -> str:
-    head = (f"{'run':32} {'outcome':14} {'time s':>13} {'accel %':>8} {'jerk %':>7} "
+    head = (f"{'run':32} {'outcome':22} {'time s':>13} {'accel %':>8} {'jerk %':>7} "
             f"{'jerk est %':>10} {'paper %':>8} {'lat max cm':>10} {'lat rms cm':>10}")
     lines = [head, "-" * len(head)]
     for r in results:
@@ -117,7 +131,7 @@ def table(results: list[dict]) -> str:
         lat_max, lat_rms = (100 * r[k] if r.get(k) is not None else None
                             for k in ("lateral_error_max_m", "lateral_error_rms_m"))
         lines.append(
-            f"{r['name']:32} {str(r.get('outcome', ''))[:14]:14} {t:>13} "
+            f"{r['name']:32} {str(r.get('outcome', ''))[:22]:22} {t:>13} "
             f"{_f(r.get('accel_compliance_pct'), '.1f'):>8} "
             f"{_f(r.get('jerk_compliance_pct'), '.1f'):>7} "
             f"{_f(r.get('jerk_compliance_estimated_pct'), '.1f'):>10} "
@@ -137,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="add IMU noise 0.2, mass x1.2 and 50 ms delay runs")
     ap.add_argument("--only", help="comma-separated substrings of run names to keep")
     ap.add_argument("--work-dir", help="keep logs and samples here (default: a temp folder)")
+    ap.add_argument("--retries", type=int, default=1,
+                    help="times a drive that never left the start is tried again (default 1)")
     args = ap.parse_args(argv)
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
     work = Path(args.work_dir or tempfile.mkdtemp(prefix="opm_closed_loop_"))
@@ -146,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     results, t0 = [], time.monotonic()
     try:
         for spec in runs(args, work):
-            results.append(drive(spec, work, log))
+            results.append(drive(spec, work, log, args.retries))
             r = results[-1]
             log(f"[{r['name']}] {r.get('outcome', r.get('reason', ''))}: jerk "
                 f"{_f(r.get('jerk_compliance_pct'), '.1f')} %, lateral max "

@@ -44,6 +44,9 @@ DESCRIPTIONS = {
 
 #: Stops for inputs that timed out (Controller.stale_reason).
 STALE_STOPS = ("pose_stale", "speed_stale", "imu_stale")
+#: s after a new trajectory during which a car at rest after such a stop drives again as soon
+#: as its inputs are fresh (the trajectory's own arrival can hold the loop up 50-100 ms).
+RESUME_WINDOW_S = 2.0
 
 
 class ControllerNode(Node):
@@ -59,7 +62,7 @@ class ControllerNode(Node):
         self._trajectories = 0
         self._last_error = ""
         self._last_out = None
-        self._new_trajectory = False
+        self._resume_until: float | None = None
 
         self._pub_cmd = self.create_publisher(JointState, topics.CONTROL_COMMAND, STREAM)
         self._pub_acc = self.create_publisher(AccelStamped, topics.ESTIMATED_ACCEL, STREAM)
@@ -92,7 +95,7 @@ class ControllerNode(Node):
             return
         self._ctl.set_reference(ref)
         self._trajectories += 1
-        self._new_trajectory = True
+        self._resume_until = self._now() + RESUME_WINDOW_S
 
     def _on_opm(self, msg: Float64MultiArray) -> None:
         try:
@@ -126,15 +129,17 @@ class ControllerNode(Node):
         t = self._now()
         start = time.perf_counter()
         est = self._est.estimate(t)
-        if self._new_trajectory:
+        if self._resume_until is not None:
             # A stop for stale inputs is latched; one at rest (e.g. at start-up, before the
             # first CAN feedback and pose arrived) is left for a new trajectory once the
-            # inputs are fresh again, not for ever.
-            self._new_trajectory = False
+            # inputs are fresh again (within RESUME_WINDOW_S of it), not never.
             ctl = self._ctl
-            if ctl.mode == Mode.STOPPED and ctl.stop_reason in STALE_STOPS \
-                    and not ctl.stale_reason(est):
+            if t > self._resume_until or ctl.mode != Mode.STOPPED \
+                    or ctl.stop_reason not in STALE_STOPS:
+                self._resume_until = None
+            elif not ctl.stale_reason(est):
                 ctl.resume()
+                self._resume_until = None
         out = self._ctl.step(est, t)
         self._step_us.append((time.perf_counter() - start) * 1e6)
         self._last_out = out
