@@ -41,7 +41,7 @@ def string_msg(text: str) -> String:
 
 
 # -- planning -------------------------------------------------------------------------------
-#: The one "joint" of a planned trajectory: the vehicle's reference point (rear axle centre).
+#: The one "joint" of a planned trajectory: the point the controller tracks (the CG).
 TRAJECTORY_JOINT = "base_link"
 
 
@@ -311,19 +311,20 @@ def steering_from_msg(msg: JointState) -> tuple[float, float]:
     return time_from_msg(msg.header.stamp), float(msg.position[names.index(STEERING_JOINT)])
 
 
+def _planar_msg(x: float, y: float, stamp: Time, base_frame: str) -> AccelStamped:
+    msg = AccelStamped()
+    msg.header.stamp, msg.header.frame_id = stamp, base_frame
+    msg.accel.linear.x, msg.accel.linear.y = float(x), float(y)
+    return msg
+
+
 def estimate_accel_msg(est, stamp: Time, base_frame: str) -> AccelStamped:
     """/control/estimated_accel: the estimator's a_x, a_y (body, m/s^2) in accel.linear, as
     /sim/ground_truth_accel carries the truth."""
-    msg = AccelStamped()
-    msg.header.stamp, msg.header.frame_id = stamp, base_frame
-    msg.accel.linear.x, msg.accel.linear.y = float(est.a_x), float(est.a_y)
-    return msg
+    return _planar_msg(est.a_x, est.a_y, stamp, base_frame)
 
 
 def estimate_jerk_msg(est, stamp: Time, base_frame: str) -> AccelStamped:
     """/control/estimated_jerk: the estimator's j_x, j_y (m/s^3) in accel.linear, as
     /sim/ground_truth_jerk carries the truth."""
-    msg = AccelStamped()
-    msg.header.stamp, msg.header.frame_id = stamp, base_frame
-    msg.accel.linear.x, msg.accel.linear.y = float(est.j_x), float(est.j_y)
-    return msg
+    return _planar_msg(est.j_x, est.j_y, stamp, base_frame)
