@@ -83,6 +83,12 @@ mock_vehicle:
     # use_sim_time:=true. real_time_factor: simulated seconds per wall-clock second.
     publish_clock: false
     real_time_factor: 1.0
+    # With publish_clock: after each /clock message wait for the bridge's command frame and
+    # the controller's command of that instant, so simulated time runs only as fast as the
+    # stack keeps up (real_time_factor is then the most it may be). A peer silent for
+    # lockstep_timeout_s (wall clock) is taken as gone until it shows again.
+    lockstep: false
+    lockstep_timeout_s: 1.0
     # Rate of /clock (Hz of simulated time; the bridge's 100 Hz ticks follow it).
     clock_rate_hz: 100.0
     # Rate of /sim/ground_truth, /sim/ground_truth_accel and /sim/ground_truth_jerk (Hz of
@@ -112,6 +118,17 @@ controller:
     controller_config: ""
     # The vehicle model the controller inverts; empty: config/vehicle.yaml.
     vehicle_config: ""
-    # Frame of /control/estimated_accel and /control/estimated_jerk.
+    # Frame of /control/estimated_accel and /control/estimated_jerk, child frame of
+    # /control/estimated_odometry; world_frame: its frame (the localisation's).
     base_frame: base_link
+    world_frame: map
+    # The measurements (pose, IMU, wheel speeds, steering angle, pedals) are held this long
+    # (s, before each step) and handed to the estimator in stamp order: the pose comes
+    # straight from the localisation, the rest a CAN bridge tick later.
+    reorder_window_s: 0.02
+    # Take the actual pedal positions (/vehicle/pedals) into the estimator's model aid and the
+    # longitudinal law. Off: measured in the multi-process closed loop, the pedal-aided law
+    # stops 0.8-1.6 m past the end of the route (0.2 m without), as the positions reach it
+    # 20-50 ms late; with it, the departure from rest keeps inside the jerk limit (issue 6).
+    use_pedal_feedback: false
     diagnostics_period: 1.0

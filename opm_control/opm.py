@@ -146,6 +146,13 @@ class OPM:
                                f"(at most {lim.max_jerk:g} m/s^3)")
 
     # -- G-G compliance -----------------------------------------------------------------------
+    def lenient(self, other: "OPM") -> "OPM":
+        """The more lenient of two OPMs in each field: what a change of preference from one
+        to the other may use while it takes effect (the planner's transition)."""
+        return OPM(max(self.a_x_max, other.a_x_max), min(self.a_x_min, other.a_x_min),
+                   max(self.a_y_max, other.a_y_max), max(self.j_x_max, other.j_x_max),
+                   max(self.j_y_max, other.j_y_max))
+
     def accel_inside(self, a_x: np.ndarray, a_y: np.ndarray, tol: float = 0.0) -> np.ndarray:
         """Boolean mask: which (a_x, a_y) samples lie inside the OPM box, widened by the
         relative tolerance ``tol`` (0.01 = 1 %)."""

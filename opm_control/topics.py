@@ -20,6 +20,7 @@ CONTROL_COMMAND = "/control/command"            # sensor_msgs/JointState
 VEHICLE_TWIST = "/vehicle/twist"                # geometry_msgs/TwistStamped
 VEHICLE_IMU = "/vehicle/imu"                    # sensor_msgs/Imu
 VEHICLE_STEERING = "/vehicle/steering"          # sensor_msgs/JointState
+VEHICLE_PEDALS = "/vehicle/pedals"              # sensor_msgs/JointState: throttle, brake 0..1
 ODOMETRY = "/localization/odometry"             # nav_msgs/Odometry
 GROUND_TRUTH = "/sim/ground_truth"              # nav_msgs/Odometry
 
@@ -37,3 +38,4 @@ CLOCK = "/clock"                                # rosgraph_msgs/Clock (mock_vehi
 # Controller (docs/nodes.md#controller)
 ESTIMATED_ACCEL = "/control/estimated_accel"    # geometry_msgs/AccelStamped: a_x, a_y (m/s^2)
 ESTIMATED_JERK = "/control/estimated_jerk"      # geometry_msgs/AccelStamped: j_x, j_y (m/s^3)
+ESTIMATED_ODOMETRY = "/control/estimated_odometry"  # nav_msgs/Odometry: the estimator's state

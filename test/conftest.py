@@ -29,6 +29,8 @@ if sys.prefix not in _prefixes:
 def pytest_configure(config):
     config.addinivalue_line("markers", "ros: starts ROS nodes as separate processes")
     config.addinivalue_line("markers", "slow: takes more than a few seconds")
+    config.addinivalue_line("markers", "closed_loop: a multi-process drive of the whole stack "
+                            "(make test-closed-loop; not repeatable enough for make test yet)")
     config.addinivalue_line("markers", "realtime: a real-time multi-process drive, sensitive to "
                                        "CPU load (make test-closed-loop)")
 

@@ -127,7 +127,7 @@ class NsClient:
         self.diag_history: list[tuple[float, str, dict[str, str]]] = []
         self.samples: dict[str, list] = {k: [] for k in
                                          ("truth", "accel", "jerk", "twist", "imu", "steering",
-                                          "odom", "clock")}
+                                          "pedals", "odom", "clock")}
         self._thread = threading.Thread(target=self._main, name="ns-client", daemon=True)
         self._thread.start()
         self._ready.wait(30)
@@ -211,6 +211,8 @@ class NsClient:
             time_from_msg(m.header.stamp), m.linear_acceleration.x, m.angular_velocity.z))
         keep("steering", JointState, topics.VEHICLE_STEERING, lambda m: (
             time_from_msg(m.header.stamp), m.position[0]))
+        keep("pedals", JointState, topics.VEHICLE_PEDALS, lambda m: (
+            time_from_msg(m.header.stamp), tuple(m.name), tuple(m.position), time.time()))
         keep("odom", Odometry, topics.ODOMETRY, lambda m: (
             time_from_msg(m.header.stamp), m.pose.pose.position.x, m.pose.pose.position.y))
         keep("clock", Clock, topics.CLOCK, lambda m: (time.monotonic(), time_from_msg(m.clock)),
@@ -491,6 +493,51 @@ def test_commands_reach_the_mock_and_move_it(rig):
           f"p50 {tx['jitter_p50_ms']} p99 {tx['jitter_p99_ms']} ms, command->frame p99 "
           f"{tx['latency_p99_ms']} ms; the mock sees ACU_STEER_CMD at {rates[0]:.0f}-"
           f"{rates[-1]:.0f} Hz")
+
+
+@ros
+@records("pedals")
+def test_bridge_publishes_the_pedal_positions_the_car_reports(rig):
+    """/vehicle/pedals carries the throttle and brake the mock's actuators have reached (its
+    EMS12 / TCS13 feedback), stamped with their arrival at the bridge."""
+    rig.start_pair(bridge={"auto_engage": "true"})
+    pedals = rig.client.samples["pedals"]
+
+    def settled(joint: str, target: float):
+        """Wait until the mock's actuator holds `target` and the bridge's topic shows it."""
+        def ok():
+            mock = float(rig.mock("vehicle").get(joint, "nan"))   # nan: no diagnostics yet
+            if not pedals or not abs(mock - target) < 0.01:
+                return False
+            values = dict(zip(pedals[-1][1], pedals[-1][2]))
+            return abs(values[joint] - target) < 0.01
+        rig.wait(ok, 10, f"{joint} at {target} in the mock and on {topics.VEHICLE_PEDALS}")
+        return rig.mock("vehicle"), dict(zip(pedals[-1][1], pedals[-1][2]))
+
+    rig.command(0.0, 0.0, 0.2)                        # standing, braking
+    rig.wait(lambda: engaged(rig), 15, "auto_engage")
+    veh, braking = settled("brake", 0.2)
+    # the other pedal: released, in the mock and on the topic (DBC resolution 0.1 %)
+    assert braking["throttle"] == pytest.approx(float(veh.get("throttle", "nan")), abs=2e-3) \
+        and braking["throttle"] < 2e-3, (braking, sorted(veh.items()))
+    rig.command(0.0, 0.3, 0.0)                        # pulling away
+    veh, driving = settled("throttle", 0.3)
+    assert driving["brake"] == pytest.approx(float(veh.get("brake", "nan")), abs=2e-3) \
+        and driving["brake"] < 2e-3, (driving, sorted(veh.items()))
+
+    n = len(pedals)
+    rig.wait(lambda: len(pedals) >= n + 50, 5, f"50 more {topics.VEHICLE_PEDALS} messages")
+    window = pedals[n:n + 50]
+    assert all(names == ("throttle", "brake") for _, names, _, _ in window), window[0]
+    stamps = [m[0] for m in window]
+    assert all(b >= a for a, b in zip(stamps, stamps[1:])), stamps
+    # stamped with the frames' arrival at the bridge (its clock: the wall clock here)
+    lags = [arrived - stamp for stamp, _, _, arrived in window]
+    assert -0.05 < min(lags) and max(lags) < 0.5, lags
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    print(f"\n[{rig.setup.kind}] {topics.VEHICLE_PEDALS}: braking {braking}, driving "
+          f"{driving}; {rate:.0f} Hz, stamp to delivery {np.median(lags) * 1e3:.1f} ms median")
+    assert rate > 50, rate                            # EMS12 at 100 Hz, TCS13 at 50 Hz
 
 
 @ros

@@ -1,10 +1,14 @@
 """The multi-process closed loop (issue 6): preference, planner, controller, can_bridge and
 mock_vehicle as separate processes in a network namespace of their own, CAN on udp_multicast,
-one real-time drive of a short route, measured against the ground truth
+drives of a short route measured against the ground truth
 (opm_control/tools/closed_loop.py: the arrangement, the sequence and the metrics).
 
 The route is written here: 60 m straight, a 90 degree left turn of radius 30 m (10 m
-clothoids), 60 m straight (177 m); the aggressive OPM (about 25 s of driving, 45 s in all).
+clothoids), 60 m straight (177 m). The drives run on simulated time in lockstep (every node on
+mock_vehicle's /clock, which moves on only once the bridge and the controller have done each
+instant's work), so a loaded machine slows them down but does not change them (measured:
+lateral error 3.3-3.7 cm in five drives in a row); `make test-closed-loop` adds the same drive
+on the wall clock (test_real_time_drive).
 Needs root and `ip netns`; skipped with the reason otherwise. Run with -s for the figures.
 """
 from __future__ import annotations
@@ -14,29 +18,23 @@ from pathlib import Path
 
 import pytest
 
+from opm_control.opm import load_presets
 from opm_control.tools.closed_loop import Unavailable, run_drive, write_turn_route
 
-# A real-time drive of five processes: on a machine shared with other CPU-bound work its 50 ms
-# CAN deadlines slip (seen as feedback_timeout or a larger lateral error). `make test` leaves it
-# out until the drive runs on simulated time; `make test-closed-loop` runs it (issue 6).
-pytestmark = [pytest.mark.ros, pytest.mark.realtime]
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-OPM = "aggressive"
-#: The acceptance figures of issue 6 (the paper: 88.3 % / 81.4 % jerk compliance, lateral
-#: error < 5 cm).
+#: The acceptance figures of issue 6 (the paper: 88.3 % / 81.4 % of samples inside the OPM,
+#: lateral error < 5 cm).
 MIN_ACCEL_PCT = 99.0
 MIN_JERK_PCT = 99.0
 MAX_LATERAL_M = 0.05
 
 
-@pytest.fixture
-def drive(tmp_path):
-    """One real-time drive per test (so that make test's retry drives again)."""
-    tmp = tmp_path
-    route = write_turn_route(tmp / "turn_177m.csv")
+def _drive(tmp_path, opm, **kw):
+    route = write_turn_route(tmp_path / "turn_177m.csv")
     try:
-        res = run_drive(route, OPM, timeout_s=75.0, work_dir=tmp / "drive",
-                        name=f"turn177-{OPM}", log=print)
+        res = run_drive(route, opm, timeout_s=kw.pop("timeout_s", 240.0),
+                        work_dir=tmp_path / "drive", name=f"turn177-{opm}", log=print, **kw)
     except Unavailable as exc:
         pytest.skip(f"the closed loop needs a network namespace: {exc}")
     shown = {k: v for k, v in res.items() if k not in ("opm",)}
@@ -44,26 +42,79 @@ def drive(tmp_path):
     return res
 
 
-def test_drive_reaches_the_end_inside_the_accel_box_on_the_path(drive):
-    res = drive
+@pytest.fixture
+def drive(tmp_path):
+    """One aggressive drive on simulated time per test (so that a retry drives again)."""
+    return _drive(tmp_path, "aggressive")
+
+
+def _assert_completed(res, as_planned: bool = True):
     where = f"(logs and samples in {res['work_dir']})"
     assert not _left_behind(res), _left_behind(res)
     assert res["outcome"] == "rest_at_end", f"{res['outcome']}; {res.get('events')} {where}"
     assert res["reached_end"] and abs(res["end_error_m"]) < 1.0, (res["end_error_m"], where)
-    assert res["travel_time_s"] >= 0.95 * res["planned_time_s"], res
+    if as_planned:
+        assert res["travel_time_s"] >= 0.95 * res["planned_time_s"], res
+    # every node kept up with simulated time while the car drove
+    assert not any(res.get("lockstep_timeouts_driving", {}).values()), (
+        res["lockstep_timeouts_driving"], where)
+    return where
+
+
+def test_drive_reaches_the_end_inside_the_accel_box_on_the_path(drive):
+    res = drive
+    where = _assert_completed(res)
+    assert res["time_base"] == "simulated, lockstep"
+    assert res["travel_time_s"] <= 1.03 * res["planned_time_s"], res
     assert res["accel_compliance_pct"] >= MIN_ACCEL_PCT, (res["accel_compliance_pct"], where)
     assert res["lateral_error_max_m"] <= MAX_LATERAL_M, (res["lateral_error_max_m"], where)
 
 
 @pytest.mark.xfail(strict=True, reason=(
     "known shortfall (issue 6): the departure from rest (brake release, 3 samples at "
-    "1.6-2.1 m/s^3) and the final standstill (rolling resistance vanishing, ~2.3 m/s^3) "
-    "leave the true jerk outside the aggressive OPM in ~1.6 % of 10 Hz samples"))
+    "1.5-2.2 m/s^3 without the pedal feedback, which is off: see use_pedal_feedback) and the "
+    "final standstill (rolling resistance vanishing, 2.3-4.6 m/s^3) leave the true jerk "
+    "outside the aggressive OPM in 1.6-2.4 % of the 10 Hz samples"))
 def test_true_jerk_compliance(drive):
     res = drive
     assert res["jerk_compliance_pct"] >= MIN_JERK_PCT, (
         f"true jerk compliance {res['jerk_compliance_pct']:.1f} % < {MIN_JERK_PCT} % of "
         f"{res['samples']} samples at 10 Hz; outside the OPM: {res['jerk_violations']}")
+
+
+def test_passenger_changes_the_preference_during_the_drive(tmp_path):
+    """Cautious at the start; 5 s into the drive the passenger asks for aggressive through the
+    preference node's parameter service. The planner replans from where the car is, the car
+    completes the route, inside cautious before the request and inside the OPM in force
+    after it (the more lenient of the two until the new plan has taken over)."""
+    res = _drive(tmp_path, "cautious", preference_change=(5.0, "aggressive"))
+    where = _assert_completed(res, as_planned=False)
+    change = res["preference_change"]
+    assert change["new_plan"], f"no new plan after the change {where}"
+    assert res["trajectories"] >= 2
+    segs = res["opm_segments"]
+    aggressive = load_presets()["aggressive"].opm.as_dict()
+    assert segs[-1]["opm"] == aggressive and segs[-1]["samples"] > 50, segs
+    assert segs[0]["samples"] > 20, segs
+    for seg in segs:
+        if seg["samples"]:
+            assert seg["accel_compliance_pct"] >= MIN_ACCEL_PCT, (seg, where)
+    assert res["accel_compliance_pct"] >= MIN_ACCEL_PCT, (res["accel_compliance_pct"], where)
+    assert res["jerk_compliance_pct"] >= 98.0, (res["jerk_violations"], where)
+    assert res["lateral_error_max_m"] <= MAX_LATERAL_M, (res["lateral_error_max_m"], where)
+    # sportier after the change: the drive is shorter than the cautious plan said
+    assert res["travel_time_s"] < res["planned_time_s"], res
+
+
+@pytest.mark.realtime
+def test_real_time_drive(tmp_path):
+    """The same drive with every node on the wall clock (their real 100 Hz / 50 Hz loops and
+    50-100 ms CAN timeouts): `make test-closed-loop`, not `make test` (a machine shared with
+    other CPU-bound work makes the deadlines slip)."""
+    res = _drive(tmp_path, "aggressive", sim_time=False, timeout_s=75.0)
+    where = _assert_completed(res)
+    assert res["accel_compliance_pct"] >= MIN_ACCEL_PCT, (res["accel_compliance_pct"], where)
+    assert res["lateral_error_max_m"] <= MAX_LATERAL_M, (res["lateral_error_max_m"], where)
 
 
 def _left_behind(res: dict) -> list[str]:

@@ -8,7 +8,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
 
 from opm_control import topics
-from opm_control.ros.convert import COMMAND_JOINTS
+from opm_control.ros.convert import COMMAND_JOINTS, pedals_msg
+from opm_control.ros.qos import STREAM
 
 pytestmark = pytest.mark.ros
 
@@ -43,3 +44,55 @@ def test_holds_the_brake_without_inputs(procs, client):
     assert kv["trajectories"] == "0"
     assert kv["mode"] == "idle" or (kv["mode"] == "stopped" and "stale" in kv["stop_reason"]), kv
     assert node.alive()
+
+
+def test_takes_the_pedal_feedback_into_its_estimator(procs, client):
+    """With use_pedal_feedback, /vehicle/pedals reaches the estimator (its pedal positions
+    show on /diagnostics); a malformed message is counted, logged once, and changes nothing."""
+    node = procs.node("controller", params={"diagnostics_period": 0.2,
+                                            "use_pedal_feedback": True})
+    lock = threading.Lock()
+    latest: dict[str, str] = {}
+
+    def on_diag(m):
+        for s in m.status:
+            if s.name.startswith("controller"):
+                with lock:
+                    latest.clear()
+                    latest.update({v.key: v.value for v in s.values})
+
+    def diag() -> dict[str, str]:
+        with lock:
+            return dict(latest)
+
+    client.node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diag, 10)
+    pub = client.node.create_publisher(JointState, topics.VEHICLE_PEDALS, STREAM)
+    client.wait_for(lambda: diag(), timeout=30, what="controller diagnostics")
+    before = diag()
+    assert before["pedals"] == "0" and before["pedal_throttle"] == "", before
+
+    def stamp():
+        return client.node.get_clock().now().to_msg()
+
+    def taken() -> bool:
+        pub.publish(pedals_msg(0.25, 0.125, stamp()))   # until the subscription has matched
+        d = diag()
+        return d.get("pedal_throttle") == "0.2500" and d.get("pedal_brake") == "0.1250"
+    client.wait_for(taken, timeout=15, what="pedal positions in the controller's estimator")
+    assert int(diag()["pedals"]) >= 1 and diag()["pedals_malformed"] == "0"
+
+    bad = [JointState(name=["throttle"], position=[0.5]),
+           JointState(name=["throttle", "brake"], position=[float("nan"), 0.0]),
+           JointState(name=["throttle", "brake"], position=[1.5, 0.0]),
+           JointState(name=["throttle", "brake"], position=[0.5, -0.2])]
+    for msg in bad:
+        msg.header.stamp = stamp()
+        pub.publish(msg)
+        time.sleep(0.05)
+    client.wait_for(lambda: diag().get("pedals_malformed") == str(len(bad)), timeout=10,
+                    what=f"{len(bad)} malformed pedal messages counted")
+    d = diag()
+    assert d["pedal_throttle"] == "0.2500" and d["pedal_brake"] == "0.1250", d
+    assert "ignored pedals" in d["last_error"], d
+    assert node.alive()
+    assert node.output().count("ignored pedals") == 1, node.output()

@@ -154,3 +154,12 @@ class TestCompliance:
             compliance(self.opm, [], [])
         with pytest.raises(ValueError, match="both"):
             compliance(self.opm, [0], [0], j_x=[0])
+
+
+def test_lenient_takes_the_looser_limit_of_each_field():
+    cautious = OPM.create(a_x_max=0.9, a_x_min=-0.9, a_y_max=0.9, j_x_max=0.6, j_y_max=0.6)
+    odd = OPM.create(a_x_max=0.5, a_x_min=-2.0, a_y_max=3.0, j_x_max=0.4, j_y_max=1.0)
+    both = cautious.lenient(odd)
+    assert both == OPM(0.9, -2.0, 3.0, 0.6, 1.0)
+    assert odd.lenient(cautious) == both
+    assert cautious.lenient(cautious) == cautious

@@ -283,7 +283,12 @@ class StateEstimator:
         F = np.eye(5)
         F[0, 2] = (-vx * s - vy * c) * dt
         F[1, 2] = (vx * c - vy * s) * dt
-        F[2, 3] = -dt
+        if self._gyro is not None:
+            # the heading integrates the gyro minus its bias; before the first gyro reading
+            # (the pose may come seconds before the CAN feedback) it does not, and the bias
+            # must not learn from the pose's yaw noise (it did: 0.003 rad/s, held with a
+            # variance that the later readings took seconds to undo)
+            F[2, 3] = -dt
         if vx > 0.5:
             F[0, 4] = -s * dt
             F[1, 4] = c * dt

@@ -39,8 +39,8 @@ from .. import topics
 from ..can import COMMAND_KINDS, CanBridge, Kind, Reason, SafetyState
 from ..can.bus import BusConfig, BusLink
 from ..opm import preset
-from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, steering_msg, time_from_msg,
-                           time_msg, twist_msg)
+from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, pedals_msg, steering_msg,
+                           time_from_msg, time_msg, twist_msg)
 from ..ros.params import declare as declare_from_config
 from ..ros.qos import LATCHED, STREAM
 from ..ros.runner import run
@@ -72,10 +72,15 @@ EXPLAIN = {
     Reason.DRIVER_BRAKE: "the driver is braking",
     Reason.DRIVER_THROTTLE: "the driver is pressing the accelerator",
 }
-#: /clock as rclpy's TimeSource takes it: the newest only.
-CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+#: /clock: the newest only, reliably (mock_vehicle's lockstep waits for this node's frame of
+#: each /clock instant: a lost message would hold the simulation up).
+CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 #: Under use_sim_time, slots of simulated time the send loop still fills after /clock jumped.
 SIM_CATCH_UP = 5
+#: s: simulated instants closer than this are the same instant.
+SIM_TIME_EPS = 1e-6
+#: /clock messages remembered to stamp frames by their arrival (at 100 Hz: 0.64 s).
+CLOCK_HISTORY = 64
 #: auto_engage waits for this long a stretch of healthy feedback, s.
 AUTO_ENGAGE_SETTLE_S = 1.0
 #: Disengagement reasons that are the driver's doing (WARN), not a fault (ERROR).
@@ -98,6 +103,9 @@ class CanBridgeNode(Node):
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
         self._sim_now = 0.0                  # s, the latest /clock (use_sim_time)
         self._clock_tick = threading.Event()
+        # (time.time() when taken, simulated t) of the newest /clock messages: a frame is
+        # stamped with the simulated time in force when it reached this host's socket
+        self._clock_walls: deque = deque(maxlen=CLOCK_HISTORY)
         self._clock_node = None
         bus_cfg = BusConfig(str(cfg["interface"]), str(cfg["channel"]), int(cfg["bitrate"]),
                             float(cfg["reconnect_min_s"]), float(cfg["reconnect_max_s"]))
@@ -136,6 +144,7 @@ class CanBridgeNode(Node):
         self._pub_twist = self.create_publisher(TwistStamped, topics.VEHICLE_TWIST, STREAM)
         self._pub_imu = self.create_publisher(Imu, topics.VEHICLE_IMU, STREAM)
         self._pub_steer = self.create_publisher(JointState, topics.VEHICLE_STEERING, STREAM)
+        self._pub_pedals = self.create_publisher(JointState, topics.VEHICLE_PEDALS, STREAM)
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
         io_group = MutuallyExclusiveCallbackGroup()
         self.create_subscription(JointState, topics.CONTROL_COMMAND, self._on_command, STREAM,
@@ -191,7 +200,23 @@ class CanBridgeNode(Node):
         t = time_from_msg(msg.clock)
         if t >= self._sim_now or t < self._sim_now - 1.0:   # ignore reordering, follow a reset
             self._sim_now = t
+            self._clock_walls.append((time.time(), t))
         self._clock_tick.set()
+
+    def _frame_time(self, frame) -> float:
+        """The node's time when frame reached this host's socket (python-can's receive
+        timestamp, wall clock, from the kernel for socketcan and udp_multicast). Under sim
+        time, the newest /clock taken before that instant: the reader thread may take the
+        frame only after a later /clock (measured: 1 frame in 10 stamped a 10 ms slot late,
+        which skews the estimator's time base); the kernel's stamp is not late."""
+        if not self._sim_time:
+            return self._now()
+        ts = frame.timestamp
+        if ts > 0.0:
+            for wall, t in reversed(list(self._clock_walls)):   # (a copy: the clock thread)
+                if wall <= ts:
+                    return t
+        return self._sim_now
 
     def _tick_time(self) -> float:
         """Clock of the jitter measurement: steady wall time, or ROS time under sim time."""
@@ -199,7 +224,7 @@ class CanBridgeNode(Node):
 
     # -- inputs ---------------------------------------------------------------------------------
     def _on_frame(self, frame) -> None:       # BusLink reader thread
-        now = self._now()
+        now = self._frame_time(frame)
         with self._lock:
             self.bridge.receive(frame, now)
 
@@ -314,12 +339,14 @@ class CanBridgeNode(Node):
         due = None
         while not self._stop.is_set():
             woken.clear()
-            now = self._now()
-            if now <= 0.0:                   # no /clock yet
+            # (the slot times are sums of the period, /clock's sums of the model step: equal
+            # instants differ in the last bits, which must not put a tick off by a slot)
+            now = self._now() + SIM_TIME_EPS
+            if now <= SIM_TIME_EPS:          # no /clock yet
                 woken.wait(0.05)
                 continue
             if due is None or now < due - 2 * period:   # first tick, or time went back
-                due = now
+                due = now - SIM_TIME_EPS
             if now < due:
                 woken.wait(0.05)
                 continue
@@ -358,17 +385,26 @@ class CanBridgeNode(Node):
             rx = self.bridge.rx
             imu, sas = rx.imu(), rx.get(Kind.STEERING_ANGLE)
             wheels, mdps = rx.get(Kind.WHEEL_SPEEDS), rx.get(Kind.MDPS)
-            checkers = rx.monitor.checkers
+            pedals = rx.get(Kind.THROTTLE_STATUS), rx.get(Kind.BRAKE_STATUS)
+            # the stamps with the records, under the lock: the reader thread may accept
+            # a newer frame before they are published
+            checkers = {k: c.last_accepted for k, c in rx.monitor.checkers.items()}
+        if self._sim_time:
+            # on simulated time the command frame is this slot's "done" for mock_vehicle's
+            # lockstep: the feedback goes out before it (else it lags the pose by the time
+            # this process takes to publish, in simulated time)
+            self._publish_feedback(imu, sas, wheels, mdps, pedals, checkers)
         self.link.send(step.frames)
         if arrival is not None:
             latency = self._tick_time() - arrival
             with self._lock:
                 self._latencies.append(latency)
-        self._publish_feedback(imu, sas, wheels, mdps, checkers)
+        if not self._sim_time:
+            self._publish_feedback(imu, sas, wheels, mdps, pedals, checkers)
         self._check_state()
 
     def _stamp(self, checkers, kind: Kind):
-        t = checkers[kind].last_accepted if kind in checkers else None
+        t = checkers.get(kind)
         return time_msg(t) if t is not None else self.get_clock().now().to_msg()
 
     def _fresh(self, kind: Kind, record, pub) -> bool:
@@ -379,7 +415,7 @@ class CanBridgeNode(Node):
         self._published[kind] = record
         return pub.get_subscription_count() > 0
 
-    def _publish_feedback(self, imu, sas, wheels, mdps, checkers) -> None:
+    def _publish_feedback(self, imu, sas, wheels, mdps, pedals, checkers) -> None:
         if self._fresh(Kind.IMU, imu, self._pub_imu):
             self._pub_imu.publish(imu_msg(imu, self._stamp(checkers, Kind.IMU), self._frame,
                                           *self._imu_std))
@@ -391,6 +427,19 @@ class CanBridgeNode(Node):
             self._pub_twist.publish(twist_msg(wheels.mean, yaw_rate,
                                               self._stamp(checkers, Kind.WHEEL_SPEEDS),
                                               self._frame))
+        # /vehicle/pedals: both positions, on each new THROTTLE_STATUS or BRAKE_STATUS (once
+        # both have come), stamped with the newer one's acceptance
+        throttle, brake = pedals
+        new = [k for k, r in ((Kind.THROTTLE_STATUS, throttle), (Kind.BRAKE_STATUS, brake))
+               if r is not None and self._published.get(k) is not r]
+        if new:
+            self._published[Kind.THROTTLE_STATUS] = throttle
+            self._published[Kind.BRAKE_STATUS] = brake
+            if (throttle is not None and brake is not None
+                    and self._pub_pedals.get_subscription_count() > 0):
+                stamp = max((self._stamp(checkers, k) for k in new),
+                            key=lambda s: (s.sec, s.nanosec))
+                self._pub_pedals.publish(pedals_msg(throttle.throttle, brake.brake, stamp))
 
     def _check_state(self) -> None:
         """Log and report at once when the safety state or the bus state changes."""

@@ -24,9 +24,11 @@ from .. import topics
 from ..control.config import ControllerConfig
 from ..control.controller import Controller, Mode
 from ..control.estimator import StateEstimator
+from ..control.inbox import ReorderBuffer
 from ..control.reference import Reference
 from ..ros.convert import (command_to_msg, estimate_accel_msg, estimate_jerk_msg,
-                           imu_from_msg, odometry_from_msg, opm_from_msg,
+                           estimate_odometry_msg,
+                           imu_from_msg, odometry_from_msg, opm_from_msg, pedals_from_msg,
                            steering_from_msg, time_msg, trajectory_arrays,
                            twist_from_msg)
 from ..ros.params import declare as declare_from_config
@@ -39,6 +41,10 @@ DESCRIPTIONS = {
     "vehicle_config": "vehicle YAML (the model the controller inverts); empty: "
                       "config/vehicle.yaml",
     "base_frame": "frame of the estimates",
+    "world_frame": "frame of the estimated pose (the localisation's)",
+    "reorder_window_s": "s the measurements are held to reach the estimator in stamp order",
+    "use_pedal_feedback": "feed the actual pedal positions of /vehicle/pedals to the estimator "
+                          "and the longitudinal law",
     "diagnostics_period": "seconds between /diagnostics messages",
 }
 
@@ -57,16 +63,22 @@ class ControllerNode(Node):
         vp = VehicleParams.load(cfg["vehicle_config"] or None)
         self._ctl = Controller(ctl_cfg, vp)
         self._est = StateEstimator(vp, ctl_cfg.estimator)
+        # the measurements reach the estimator in stamp order (control/inbox.py)
+        self._inbox = ReorderBuffer(float(cfg["reorder_window_s"]))
         self._frame = cfg["base_frame"]
         self._step_us: deque[float] = deque(maxlen=1000)
         self._trajectories = 0
         self._last_error = ""
         self._last_out = None
         self._resume_until: float | None = None
+        self._pedals = 0              # /vehicle/pedals messages taken
+        self._bad_pedals = 0          # and refused as malformed
 
         self._pub_cmd = self.create_publisher(JointState, topics.CONTROL_COMMAND, STREAM)
         self._pub_acc = self.create_publisher(AccelStamped, topics.ESTIMATED_ACCEL, STREAM)
         self._pub_jerk = self.create_publisher(AccelStamped, topics.ESTIMATED_JERK, STREAM)
+        self._pub_odom = self.create_publisher(Odometry, topics.ESTIMATED_ODOMETRY, STREAM)
+        self._world = cfg["world_frame"]
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
         self.create_subscription(MultiDOFJointTrajectory, topics.TRAJECTORY, self._on_traj,
                                  LATCHED)
@@ -75,6 +87,9 @@ class ControllerNode(Node):
         self.create_subscription(Imu, topics.VEHICLE_IMU, self._on_imu, STREAM)
         self.create_subscription(TwistStamped, topics.VEHICLE_TWIST, self._on_twist, STREAM)
         self.create_subscription(JointState, topics.VEHICLE_STEERING, self._on_steering, STREAM)
+        if cfg["use_pedal_feedback"]:
+            self.create_subscription(JointState, topics.VEHICLE_PEDALS, self._on_pedals,
+                                     STREAM)
         self.create_timer(1.0 / ctl_cfg.rate_hz, self._step)
         self.create_timer(float(cfg["diagnostics_period"]), self._publish_diagnostics)
 
@@ -105,16 +120,16 @@ class ControllerNode(Node):
             self.get_logger().error(self._last_error)
 
     def _on_odom(self, msg: Odometry) -> None:
-        t, x, y, yaw, vx = odometry_from_msg(msg)
-        self._est.pose(self._stamp(t), x, y, yaw, vx)
+        t, x, y, yaw, vx, vy, yaw_rate = odometry_from_msg(msg)
+        self._inbox.push(self._stamp(t), self._est.pose, x, y, yaw, vx, vy, yaw_rate)
 
     def _on_imu(self, msg: Imu) -> None:
         t, a_x, a_y, yaw_rate = imu_from_msg(msg)
-        self._est.imu(self._stamp(t), a_x, a_y, yaw_rate)
+        self._inbox.push(self._stamp(t), self._est.imu, a_x, a_y, yaw_rate)
 
     def _on_twist(self, msg: TwistStamped) -> None:
         t, v = twist_from_msg(msg)
-        self._est.vehicle_speed(self._stamp(t), v)
+        self._inbox.push(self._stamp(t), self._est.vehicle_speed, v)
 
     def _on_steering(self, msg: JointState) -> None:
         try:
@@ -122,12 +137,27 @@ class ControllerNode(Node):
         except ValueError as exc:
             self._last_error = str(exc)
             return
-        self._est.steering(self._stamp(t), angle)
+        self._inbox.push(self._stamp(t), self._est.steering, angle)
+
+    def _on_pedals(self, msg: JointState) -> None:
+        try:
+            t, throttle, brake = pedals_from_msg(msg)
+        except ValueError as exc:
+            self._bad_pedals += 1
+            self._last_error = f"ignored pedals: {exc}"
+            if self._bad_pedals == 1:
+                self.get_logger().error(f"{self._last_error} (further malformed "
+                                        f"{topics.VEHICLE_PEDALS} only counted on "
+                                        f"{topics.DIAGNOSTICS})")
+            return
+        self._pedals += 1
+        self._inbox.push(self._stamp(t), self._est.pedals, throttle, brake)
 
     # -- the 50 Hz step -----------------------------------------------------------------------
     def _step(self) -> None:
         t = self._now()
         start = time.perf_counter()
+        self._inbox.release(t)
         est = self._est.estimate(t)
         if self._resume_until is not None:
             # A stop for stale inputs is latched; one at rest (e.g. at start-up, before the
@@ -148,6 +178,8 @@ class ControllerNode(Node):
                                              out.accel_request, stamp))
         self._pub_acc.publish(estimate_accel_msg(est, stamp, self._frame))
         self._pub_jerk.publish(estimate_jerk_msg(est, stamp, self._frame))
+        if self._pub_odom.get_subscription_count():
+            self._pub_odom.publish(estimate_odometry_msg(est, stamp, self._world, self._frame))
 
     def _publish_diagnostics(self) -> None:
         out = self._last_out
@@ -161,7 +193,11 @@ class ControllerNode(Node):
             status.message = mode + (f": {out.stop_reason}" if out and out.stop_reason else "")
         steps = np.array(self._step_us) if self._step_us else np.zeros(1)
         kv = {"mode": mode, "stop_reason": out.stop_reason if out else "",
-              "trajectories": self._trajectories, "last_error": self._last_error,
+              "trajectories": self._trajectories,
+              "late_measurements": self._inbox.late, "last_error": self._last_error,
+              "pedals": self._pedals, "pedals_malformed": self._bad_pedals,
+              "pedal_throttle": _fmt_opt(self._est.throttle),
+              "pedal_brake": _fmt_opt(self._est.brake),
               "step_us_p50": f"{np.percentile(steps, 50):.0f}",
               "step_us_p99": f"{np.percentile(steps, 99):.0f}"}
         if out is not None:
@@ -171,6 +207,10 @@ class ControllerNode(Node):
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self._pub_diag.publish(msg)
+
+
+def _fmt_opt(v: float | None) -> str:
+    return "" if v is None else f"{v:.4f}"
 
 
 def main(args: list[str] | None = None) -> int:

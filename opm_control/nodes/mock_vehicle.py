@@ -9,6 +9,19 @@ times real_time_factor: before each step it hands the core the frames the BusLin
 thread received (stamped with the simulated time), after it sends the feedback frames that
 are due (minus the injected losses and counter errors) and publishes the GNSS/INS pose, the
 ground truth and, with publish_clock, /clock.
+
+With publish_clock and lockstep, simulated time moves on only as fast as the stack keeps up:
+after each /clock message the simulation waits (wall clock) until each peer has done the work
+of that instant, so a drive is the same on a fast host, a loaded one and an emulated VM:
+
+- the CAN bridge: a steering command frame on the bus after the /clock message (the bridge
+  sends one per 10 ms slot of simulated time, at the fastest command rate);
+- the controller: a /control/command stamped within its period (config/controller.yaml
+  rate_hz) of the new time.
+
+A peer is waited for once it has shown itself (a frame, a command); when it has not answered
+within lockstep_timeout_s it is taken as gone (counted, logged) until it shows again, so a
+node that died or was never started cannot freeze the car's world.
 """
 from __future__ import annotations
 
@@ -27,11 +40,15 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
 
 from .. import topics
 from ..can import COMMAND_KINDS, FEEDBACK_KINDS, Codec
 from ..can.bus import BusConfig, BusLink
-from ..ros.convert import accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_msg
+from ..can.records import Kind
+from ..control.config import ControllerConfig
+from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_from_msg,
+                           time_msg)
 from ..ros.params import declare as declare_from_config
 from ..ros.params import defaults
 from ..ros.qos import STREAM
@@ -52,7 +69,11 @@ DESCRIPTIONS = {
     "initial_yaw": "initial heading, rad (counter-clockwise from x)",
     "initial_speed": "initial speed, m/s (the actuators start holding it)",
     "publish_clock": "publish /clock from the simulated time (start 0 s)",
-    "real_time_factor": "simulated seconds per wall-clock second (> 0)",
+    "real_time_factor": "simulated seconds per wall-clock second (> 0); with lockstep, the "
+                        "most it may be",
+    "lockstep": "with publish_clock: after each /clock wait for the bridge's command frame "
+                "and the controller's command of that instant",
+    "lockstep_timeout_s": "wall-clock s a peer may take to answer before it is taken as gone",
     "clock_rate_hz": "rate of /clock, Hz of simulated time (at most the model rate)",
     "ground_truth_rate_hz": "rate of /sim/ground_truth*, Hz of simulated time",
     "world_frame": "frame_id of the odometry poses",
@@ -78,6 +99,8 @@ CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
 #: Wall-clock seconds the simulation may fall behind before it gives up catching up (on the
 #: wall clock; with publish_clock it slips after two steps).
 MAX_LAG_S = 0.1
+#: Wall-clock seconds of a lockstep wait after which /clock is published again.
+LOCKSTEP_REPEAT_S = 0.05
 #: Seconds the process may take to shut down after close() (see arm_shutdown_guard).
 SHUTDOWN_GRACE_S = 5
 
@@ -113,6 +136,10 @@ class MockVehicleNode(Node):
                 raise ValueError(reason)
         if not cfg["real_time_factor"] > 0:
             raise ValueError(f"real_time_factor: must be > 0, got {cfg['real_time_factor']}")
+        if cfg["lockstep"] and not cfg["publish_clock"]:
+            raise ValueError("lockstep: needs publish_clock (the simulation owns the time)")
+        if not cfg["lockstep_timeout_s"] > 0:
+            raise ValueError(f"lockstep_timeout_s: must be > 0, got {cfg['lockstep_timeout_s']}")
         if cfg["sensor_noise_scale"] < 0:
             raise ValueError(f"sensor_noise_scale: must be >= 0, got {cfg['sensor_noise_scale']}")
 
@@ -151,6 +178,17 @@ class MockVehicleNode(Node):
         self._pace = (time.monotonic(), self.mock.t)
         self._rtf_measured = math.nan
         self._apply_injection()
+        self._lockstep = bool(cfg["lockstep"])
+        self._lockstep_timeout = float(cfg["lockstep_timeout_s"])
+        self._sync = threading.Condition()
+        self._cmd_id = codec.frame_id(Kind.STEERING_COMMAND)   # the fastest command: 100 Hz
+        self._cmd_frames = 0                 # steering command frames received (all time)
+        self._ctl_stamp = -math.inf          # s, stamp of the newest /control/command
+        self._ctl_period = ControllerConfig.load(None).dt
+        self._peers = {"can_bridge": False, "controller": False}   # shown, not gone
+        self._lock_waits = {k: 0 for k in self._peers}              # slots waited for
+        self._lock_timeouts = {k: 0 for k in self._peers}
+        self._lock_wait_s = 0.0              # wall-clock s spent waiting, all peers
 
         self._pub_odom = self.create_publisher(Odometry, topics.ODOMETRY, STREAM)
         self._pub_gt = self.create_publisher(Odometry, topics.GROUND_TRUTH, STREAM)
@@ -165,7 +203,10 @@ class MockVehicleNode(Node):
         bus_cfg = BusConfig(str(cfg["interface"]), str(cfg["channel"]), int(cfg["bitrate"]),
                             float(cfg["reconnect_min_s"]), float(cfg["reconnect_max_s"]))
         own = {codec.frame_id(k) for k in FEEDBACK_KINDS}
-        self.link = BusLink(bus_cfg, self._rx.append, own_ids=own).start()
+        if self._lockstep:
+            self.create_subscription(JointState, topics.CONTROL_COMMAND, self._on_command,
+                                     STREAM)
+        self.link = BusLink(bus_cfg, self._on_frame, own_ids=own).start()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._simulate, name="sim", daemon=True)
         self._thread.start()
@@ -173,7 +214,9 @@ class MockVehicleNode(Node):
         s = self.mock.state
         self.get_logger().info(
             f"bus {bus_cfg.describe()}, model at {rate:g} Hz, real_time_factor {self._rtf:g}"
-            f"{', publishing /clock' if self._publish_clock else ''}; start at x={s.x:g} "
+            f"{', publishing /clock' if self._publish_clock else ''}"
+            f"{', lockstep with can_bridge and controller' if self._lockstep else ''}; "
+            f"start at x={s.x:g} "
             f"y={s.y:g} yaw={s.yaw:g} v={s.vx:g}")
 
     # -- fault injection parameters -------------------------------------------------------------
@@ -233,6 +276,58 @@ class MockVehicleNode(Node):
             out.append(f)
         return out
 
+    # -- lockstep -------------------------------------------------------------------------------
+    def _on_frame(self, frame) -> None:             # BusLink reader thread
+        self._rx.append(frame)
+        if self._lockstep and frame.arbitration_id == self._cmd_id:
+            with self._sync:
+                self._cmd_frames += 1
+                self._peers["can_bridge"] = True
+                self._sync.notify_all()
+
+    def _on_command(self, msg: JointState) -> None:
+        with self._sync:
+            self._ctl_stamp = max(self._ctl_stamp, time_from_msg(msg.header.stamp))
+            self._peers["controller"] = True
+            self._sync.notify_all()
+
+    def _await_peers(self, t: float, frames_before: int) -> None:
+        """Wait until the bridge has sent its command frame after /clock t and the controller
+        has stamped a command within its period of t (each if it is around)."""
+        # the controller's timer fires at multiples of its period; half a /clock step of
+        # tolerance absorbs the float sums of the model time
+        ctl_due = t - self._ctl_period + 0.5 * self.mock.dt * self._clock_every
+        start = time.monotonic()
+        deadline = start + self._lockstep_timeout
+        waited = set()
+        with self._sync:
+            while not self._stop.is_set():
+                missing = []
+                if self._peers["can_bridge"] and self._cmd_frames <= frames_before:
+                    missing.append("can_bridge")
+                if self._peers["controller"] and self._ctl_stamp < ctl_due:
+                    missing.append("controller")
+                if not missing:
+                    break
+                waited.update(missing)
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    for peer in missing:
+                        self._peers[peer] = False
+                        self._lock_timeouts[peer] += 1
+                    self.get_logger().warning(
+                        f"lockstep: no answer from {', '.join(missing)} at t={t:.3f} s within "
+                        f"{self._lockstep_timeout:g} s; going on without until it shows again")
+                    break
+                self._sync.wait(min(left, LOCKSTEP_REPEAT_S))
+                if time.monotonic() - start >= LOCKSTEP_REPEAT_S:
+                    # a subscriber that lost the message (best effort: rclpy's own /clock
+                    # subscription) gets it again
+                    self._pub_clock.publish(Clock(clock=time_msg(t)))
+            for peer in waited:
+                self._lock_waits[peer] += 1
+            self._lock_wait_s += time.monotonic() - start
+
     # -- the simulation thread -------------------------------------------------------------------
     def _simulate(self) -> None:
         dt = self.mock.dt
@@ -252,12 +347,17 @@ class MockVehicleNode(Node):
                 due = wall
             due += period
             try:
-                self._one_step(dt)
+                with self._sync:
+                    frames_before = self._cmd_frames
+                t_clock = self._one_step(dt, frames_before)
+                if t_clock is not None:
+                    due = max(due, time.monotonic() - period)  # waiting is not falling behind
             except Exception as exc:  # a bug must show, not silently freeze the car
                 self.get_logger().error(f"simulation step failed: {exc!r}")
                 raise
 
-    def _one_step(self, dt: float) -> None:
+    def _one_step(self, dt: float, frames_before: int = 0) -> float | None:
+        """One model step; with lockstep, the simulated time if it waited for the peers."""
         with self._lock:
             m = self.mock
             while self._rx:
@@ -273,10 +373,17 @@ class MockVehicleNode(Node):
             self._steps += 1
             steps = self._steps
             self._watch_commands(state.t)
-        self.link.send(frames)
         stamp = time_msg(state.t) if self._publish_clock else self.get_clock().now().to_msg()
+        waited = None
         if self._pub_clock is not None and steps % self._clock_every == 0:
+            # The time first, then what was measured at it: a receiver (the bridge) stamps
+            # frames with its newest /clock. With lockstep, only once the peers are at this
+            # time (the bridge has sent its frame of the slot, so it has taken the /clock).
             self._pub_clock.publish(Clock(clock=time_msg(state.t)))
+            if self._lockstep:
+                self._await_peers(state.t, frames_before)
+                waited = state.t
+        self.link.send(frames)
         if steps % self._gt_every == 0:     # (messages are built only for subscribers)
             if self._pub_gt.get_subscription_count():
                 self._pub_gt.publish(ground_truth_msg(state, stamp, self._world, self._base))
@@ -290,6 +397,7 @@ class MockVehicleNode(Node):
             self._pub_odom.publish(pose_msg(pose, stamp, self._world, self._base,
                                             g.position_noise_std, g.yaw_noise_std,
                                             g.speed_noise_std, g.yaw_rate_noise_std))
+        return waited
 
     def _watch_commands(self, t: float) -> None:
         for kind in COMMAND_KINDS:
@@ -325,7 +433,11 @@ class MockVehicleNode(Node):
                            rejected=m.rejected, unknown=m.unknown, **self._inject)
             sim = dict(t=s.t, steps=self._steps, real_time_factor=self._rtf,
                        measured_real_time_factor=self._rtf_measured, overruns=self._overruns,
-                       publish_clock=self._publish_clock,
+                       publish_clock=self._publish_clock, lockstep=self._lockstep,
+                       lockstep_wait_s=self._lock_wait_s,
+                       **{f"lockstep_{k}": v for k, v in self._peers.items()},
+                       **{f"lockstep_waits_{k}": v for k, v in self._lock_waits.items()},
+                       **{f"lockstep_timeouts_{k}": v for k, v in self._lock_timeouts.items()},
                        **{f"injected_{k}": v for k, v in self._injected.items()})
         name = self.get_name()
 

@@ -143,6 +143,9 @@ COMMAND_ACCEL = "accel"
 #: The one joint of /vehicle/steering: position road-wheel angle (rad), velocity its rate
 #: (rad/s, magnitude: the SAS sends no sign), effort the driver's column torque (Nm).
 STEERING_JOINT = "steering_angle"
+#: Joints of /vehicle/pedals, values in ``position``: the actuator positions the car reports
+#: (THROTTLE_STATUS, BRAKE_STATUS), fractions 0..1.
+PEDAL_JOINTS = ("throttle", "brake")
 #: Covariance of a value that is not measured (REP 145 uses -1 for orientation only).
 UNKNOWN_VARIANCE = 1e6
 
@@ -167,18 +170,24 @@ def command_to_msg(steering_angle: float, throttle: float, brake: float,
     return msg
 
 
+def _joints(msg: JointState, what: str, needed, note: str = "") -> dict[str, float]:
+    """name -> position of a JointState; ValueError if names and positions differ in length
+    or a needed joint is missing."""
+    names, values = list(msg.name), list(msg.position)
+    if len(names) != len(values):
+        raise ValueError(f"{what}: {len(names)} names but {len(values)} positions")
+    by_name = dict(zip(names, values))
+    missing = [n for n in needed if n not in by_name]
+    if missing:
+        raise ValueError(f"{what}: missing joints {missing} (need {list(needed)}{note})")
+    return by_name
+
+
 def command_from_msg(msg: JointState, timestamp: float) -> ControlCommand:
     """The controller's command; ``timestamp`` is when it was received (the bridge's clock).
     Raises ValueError if a joint is missing or names and positions differ in length;
     non-finite values pass through (the safety layer ignores such a command)."""
-    names, values = list(msg.name), list(msg.position)
-    if len(names) != len(values):
-        raise ValueError(f"command: {len(names)} names but {len(values)} positions")
-    by_name = dict(zip(names, values))
-    missing = [n for n in COMMAND_JOINTS if n not in by_name]
-    if missing:
-        raise ValueError(f"command: missing joints {missing} (need {list(COMMAND_JOINTS)}, "
-                         f"optional {COMMAND_ACCEL!r})")
+    by_name = _joints(msg, "command", COMMAND_JOINTS, f", optional {COMMAND_ACCEL!r}")
     accel = by_name.get(COMMAND_ACCEL)
     return ControlCommand(float(by_name["steering_angle"]), float(by_name["throttle"]),
                           float(by_name["brake"]), float(timestamp),
@@ -223,6 +232,16 @@ def steering_msg(angle: SteeringAngle, mdps: MdpsStatus | None, stamp: Time) -> 
     msg.position = [float(angle.road_wheel_angle)]
     msg.velocity = [float(angle.road_wheel_rate)]
     msg.effort = [float(mdps.driver_torque) if mdps is not None else 0.0]
+    return msg
+
+
+def pedals_msg(throttle: float, brake: float, stamp: Time) -> JointState:
+    """/vehicle/pedals: joints PEDAL_JOINTS (see there); ``stamp`` the time the newer of the
+    two feedback records was accepted."""
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(PEDAL_JOINTS)
+    msg.position = [float(throttle), float(brake)]
     return msg
 
 
@@ -284,11 +303,13 @@ def jerk_msg(state, stamp: Time, base_frame: str) -> AccelStamped:
 
 
 # -- controller: reading the vehicle topics, publishing the estimates -------------------------
-def odometry_from_msg(msg: Odometry) -> tuple[float, float, float, float, float]:
-    """(stamp s, x, y, yaw, v_x) of /localization/odometry."""
+def odometry_from_msg(msg: Odometry) -> tuple[float, float, float, float, float, float, float]:
+    """(stamp s, x, y, yaw, v_x, v_y, yaw rate) of /localization/odometry (the twist in the
+    body frame, child_frame_id, as REP 105 has it)."""
+    tw = msg.twist.twist
     return (time_from_msg(msg.header.stamp), msg.pose.pose.position.x,
             msg.pose.pose.position.y, quaternion_to_yaw(msg.pose.pose.orientation),
-            msg.twist.twist.linear.x)
+            tw.linear.x, tw.linear.y, tw.angular.z)
 
 
 def imu_from_msg(msg: Imu) -> tuple[float, float, float, float]:
@@ -311,6 +332,22 @@ def steering_from_msg(msg: JointState) -> tuple[float, float]:
     return time_from_msg(msg.header.stamp), float(msg.position[names.index(STEERING_JOINT)])
 
 
+def pedals_from_msg(msg: JointState) -> tuple[float, float, float]:
+    """(stamp s, throttle, brake) of /vehicle/pedals. Raises ValueError, with the reason, if
+    a joint is missing, names and positions differ in length, or a position is not a finite
+    fraction in [0, 1]."""
+    by_name = _joints(msg, "pedals", PEDAL_JOINTS)
+    out = []
+    for name in PEDAL_JOINTS:
+        v = float(by_name[name])
+        if not math.isfinite(v):
+            raise ValueError(f"pedals: {name} is not finite ({v})")
+        if not 0.0 <= v <= 1.0:
+            raise ValueError(f"pedals: {name} {v:g} outside [0, 1]")
+        out.append(v)
+    return time_from_msg(msg.header.stamp), out[0], out[1]
+
+
 def _planar_msg(x: float, y: float, stamp: Time, base_frame: str) -> AccelStamped:
     msg = AccelStamped()
     msg.header.stamp, msg.header.frame_id = stamp, base_frame
@@ -322,6 +359,12 @@ def estimate_accel_msg(est, stamp: Time, base_frame: str) -> AccelStamped:
     """/control/estimated_accel: the estimator's a_x, a_y (body, m/s^2) in accel.linear, as
     /sim/ground_truth_accel carries the truth."""
     return _planar_msg(est.a_x, est.a_y, stamp, base_frame)
+
+
+def estimate_odometry_msg(est, stamp: Time, world_frame: str, base_frame: str) -> Odometry:
+    """/control/estimated_odometry: the estimator's pose (x, y, yaw of the CG in world_frame)
+    and body twist (v_x, v_y, yaw rate), laid out as /sim/ground_truth (no covariances)."""
+    return ground_truth_msg(est, stamp, world_frame, base_frame)
 
 
 def estimate_jerk_msg(est, stamp: Time, base_frame: str) -> AccelStamped:

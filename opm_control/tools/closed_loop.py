@@ -123,6 +123,16 @@ DEPART_SPEED = 0.01         # m/s: the car has left
 REST_SPEED = 0.005          # m/s: the car is at rest
 END_RADIUS = 2.0            # m from the end of the path: "at the end"
 TAIL_S = 1.0                # s recorded after the rest
+#: Under sim time, the most simulated seconds per wall-clock second: lockstep holds the
+#: simulation to what the stack keeps up with; this bounds it from above so a planner solve
+#: (wall-clock work the lockstep does not wait for) spans as much simulated time as on the car
+#: at most this many times over.
+DEFAULT_REAL_TIME_FACTOR = 2.0
+#: Relative tolerance of the check of a plan against the OPM (its grid's rounding).
+PLAN_TOL = 0.01
+#: s after a change of preference's transition ends in the plan before the new OPM is the
+#: one the car must meet: the controller's actuator lags (about 0.3 s) and its plan clock.
+TRANSITION_MARGIN_S = 1.0
 
 
 class Unsupported(RuntimeError):
@@ -209,13 +219,29 @@ def _stop_all(procs: Sequence[_Proc], grace_s: float = 8.0) -> None:
         p.kill()
 
 
+class _HostNetwork:
+    """The host's own network in place of a namespace (where the run is isolated already,
+    as in the vcan0 VM, or where the CAN bus lives in it: vcan0)."""
+    name = "host"
+    exec_prefix: list[str] = []
+
+    def enter_thread(self) -> None:
+        pass
+
+    def remove(self) -> None:
+        pass
+
+    def exists(self) -> bool:
+        return False
+
+
 # -- the recorder: a ROS client in a thread inside the namespace --------------------------------
 class _Recorder:
     def __init__(self, ns: NetNamespace, domain_id: int):
         self.ns = ns
         self.domain_id = domain_id
         self.lock = threading.Lock()
-        self.trajectories: list[tuple[float, dict]] = []      # (monotonic, arrays)
+        self.trajectories: list[tuple[float, float, dict]] = []  # (monotonic, stamp, arrays)
         self.truth: list[tuple] = []       # (stamp, x, y, yaw, vx, vy, r)
         self.accel: dict[int, tuple] = {}  # stamp ns -> (a_x, a_y)
         self.jerk: dict[int, tuple] = {}
@@ -299,7 +325,8 @@ class _Recorder:
             except ValueError:
                 return
             with self.lock:
-                self.trajectories.append((time.monotonic(), cols))
+                self.trajectories.append((time.monotonic(), time_from_msg(msg.header.stamp),
+                                          cols))
 
         def on_truth(m):
             p, tw = m.pose.pose, m.twist.twist
@@ -336,6 +363,35 @@ class _Recorder:
         # made now, not when the drive starts: a new endpoint then is discovery work for
         # every node at the moment that matters
         self._path_pub = n.create_publisher(PathMsg, topics.REFERENCE_PATH, LATCHED)
+        from rcl_interfaces.srv import SetParametersAtomically
+        self._pref = n.create_client(
+            SetParametersAtomically, f"/{topics.PREFERENCE_NODE}/set_parameters_atomically")
+
+    def sim_now(self) -> float:
+        """The newest ground-truth stamp, s (simulated time under sim time; 0 before any)."""
+        truth = self.truth
+        return truth[-1][0] * 1e-9 if truth else 0.0
+
+    def set_preset(self, preset: str, timeout: float = 30.0) -> tuple[bool, str]:
+        """The passenger's request: the preference node's preset parameter, by the
+        set_parameters_atomically service (as `python -m opm_control.pref` sends it).
+        (accepted, reason)."""
+        from rcl_interfaces.srv import SetParametersAtomically
+        from rclpy.parameter import Parameter
+
+        from ..preference import PRESET_KEY
+        req = SetParametersAtomically.Request(
+            parameters=[Parameter(PRESET_KEY, value=preset).to_parameter_msg()])
+        if not self.run(lambda: self._pref.service_is_ready()):
+            raise DriveError(f"the preference service is not available ({self._pref.srv_name})")
+        future = self.run(lambda: self._pref.call_async(req))
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise DriveError(f"no answer to the preference request within {timeout:g} s")
+            time.sleep(0.01)
+        res = future.result().result
+        return bool(res.successful), str(res.reason)
 
     def run(self, fn, timeout: float = 15.0):
         """fn() in the recorder's thread (its sockets belong to the namespace)."""
@@ -490,7 +546,24 @@ def truncate_route(src: str | os.PathLike, dst: str | os.PathLike, length_m: flo
 
 
 # -- metrics ----------------------------------------------------------------------------------
-def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
+def _transition_end(change: dict, speed_scale: float) -> float:
+    """Stamp (s) from which the OPM chosen by a change of preference is the one to meet: the
+    new plan's last sample outside it (the planner's transition), re-timed as the controller
+    re-times the plan (speed_scale), or the new plan's arrival if later, plus
+    TRANSITION_MARGIN_S for the car to follow (its actuator lags)."""
+    cols, new = change["cols"], change["opm"]
+    if cols is None:                      # no new plan came: the old one stays in force
+        return math.inf
+    t, a_x, a_y = cols["t"], cols["a_x"], cols["a_y"]
+    j_x = np.concatenate([[0.0], np.diff(a_x) / np.maximum(np.diff(t), 1e-6)])
+    j_y = np.concatenate([[0.0], np.diff(a_y) / np.maximum(np.diff(t), 1e-6)])
+    outside = ~(new.accel_inside(a_x, a_y, PLAN_TOL) & new.jerk_inside(j_x, j_y, PLAN_TOL))
+    t_last = float(t[np.nonzero(outside)[0][-1]] - t[0]) if outside.any() else 0.0
+    return max(change["arrival"], change["stamp"] + t_last / speed_scale) + TRANSITION_MARGIN_S
+
+
+def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
+             change: dict | None = None, speed_scale: float = 1.0) -> dict:
     from ..control.reference import Reference
     dt = 1.0 / SAMPLE_HZ
     truth = sorted(rec.truth)
@@ -498,13 +571,14 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
         raise DriveError("no ground truth recorded")
     tr = np.array(truth, dtype=float)
     stamp_ns = np.array([t[0] for t in truth], dtype=np.int64)
-    wall = stamp_ns * 1e-9
+    stamp = stamp_ns * 1e-9
     x, y, vx, vy = tr[:, 1], tr[:, 2], tr[:, 4], tr[:, 5]
     speed = np.hypot(vx, vy)
-    # simulated time: consecutive messages are dt apart; a lost message shows as a stamp gap
-    gaps = np.diff(wall) > 1.6 * dt
-    steps = np.concatenate([[0], np.cumsum(np.where(gaps, np.maximum(np.round(np.diff(wall) / dt),
-                                                                      1), 1))])
+    # consecutive messages are dt of simulated time apart; a lost message shows as a stamp
+    # gap (on the wall clock the stamps jitter by the publishing: hence the rounding)
+    gaps = np.diff(stamp) > 1.6 * dt
+    steps = np.concatenate([[0], np.cumsum(np.where(gaps, np.maximum(np.round(np.diff(stamp)
+                                                                               / dt), 1), 1))])
     t_sim = steps * dt
     ax = np.array([rec.accel.get(int(k), (math.nan, math.nan))[0] for k in stamp_ns])
     ay = np.array([rec.accel.get(int(k), (math.nan, math.nan))[1] for k in stamp_ns])
@@ -519,7 +593,7 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
         p = geo.project(float(x[i]), float(y[i]), hint, window=40)
         hint = p.index
         s[i], e_y[i] = p.s, p.e_y
-    after = wall >= t_traj_wall - 0.5
+    after = stamp >= t_plan - 0.5
     moving = np.nonzero(after & (speed > DEPART_SPEED))[0]
     out: dict = {"samples_recorded": int(len(x)), "sample_gaps": int(np.sum(gaps))}
     if len(moving) == 0:
@@ -541,7 +615,35 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
     ok[1:] = ~gaps
     jw = np.arange(len(x))[w][ok[w]]
 
-    # estimates: the newest at each sample's wall stamp
+    # the OPM in force at each sample: the first; with a change of preference, the more
+    # lenient of both from the request to the end of the planner's transition, the new one
+    # after it
+    opms = [opm]
+    which = np.zeros(len(x), dtype=int)
+    segments = [{"opm": opm.as_dict(), "from_s": 0.0}]
+    if change is not None:
+        t_trans = _transition_end(change, speed_scale)
+        opms += [opm.lenient(change["opm"]), change["opm"]]
+        which[stamp >= change["t"]] = 1
+        which[stamp >= t_trans] = 2
+        segments += [{"opm": opms[1].as_dict(), "from_s": change["t"]},
+                     {"opm": opms[2].as_dict(), "from_s": t_trans}]
+
+    def inside(idx, a_x, a_y, j_x=None, j_y=None) -> np.ndarray:
+        """Which of the samples idx are inside the OPM in force at each."""
+        mask = np.zeros(len(idx), bool)
+        for k, o in enumerate(opms):
+            sel = which[idx] == k
+            m = o.accel_inside(a_x[sel], a_y[sel])
+            if j_x is not None:
+                m = m & o.jerk_inside(j_x[sel], j_y[sel])
+            mask[sel] = m
+        return mask
+
+    def pct(mask) -> float:
+        return 100.0 * float(np.mean(mask)) if len(mask) else math.nan
+
+    # estimates: the newest at each sample's stamp
     ea = np.array(sorted(rec.est_accel)) if rec.est_accel else np.zeros((0, 3))
     ej = np.array(sorted(rec.est_jerk)) if rec.est_jerk else np.zeros((0, 3))
 
@@ -550,13 +652,19 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
             return np.full((len(t), 2), math.nan)
         k = np.clip(np.searchsorted(table[:, 0], t, side="right") - 1, 0, len(table) - 1)
         return table[k, 1:3]
-    est_a = newest(ea, wall[w])
-    est_j = newest(ej, wall[w])
-
-    c_true = compliance(opm, ax[w], ay[w])
-    c_jerk = compliance(opm, ax[jw], ay[jw], jx[jw], jy[jw])
-    c_inst = compliance(opm, ax[w], ay[w], jxi[w], jyi[w])
-    c_est = compliance(opm, est_a[:, 0], est_a[:, 1], est_j[:, 0], est_j[:, 1])
+    iw = np.arange(len(x))[w]
+    est_a = newest(ea, stamp[w])
+    est_j = newest(ej, stamp[w])
+    in_accel = inside(iw, ax[w], ay[w])
+    in_jerk = inside(jw, np.zeros(len(jw)), np.zeros(len(jw)), jx[jw], jy[jw])
+    in_inst = inside(iw, np.zeros(len(iw)), np.zeros(len(iw)), jxi[w], jyi[w])
+    in_est_a = inside(iw, est_a[:, 0], est_a[:, 1])
+    in_est_j = inside(iw, np.zeros(len(iw)), np.zeros(len(iw)), est_j[:, 0], est_j[:, 1])
+    for k, seg in enumerate(segments):
+        sel_a, sel_j = which[iw] == k, which[jw] == k
+        seg.update(samples=int(np.sum(sel_a)), accel_compliance_pct=pct(in_accel[sel_a]),
+                   jerk_compliance_pct=pct(in_jerk[sel_j]),
+                   jerk_compliance_estimated_pct=pct(in_est_j[sel_a]))
     ey = e_y[w]
     rested = len(rest) > 0
     out.update({
@@ -564,11 +672,11 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
         "reached_end": bool(rested and abs(geo.s_end - s[i1]) <= END_RADIUS),
         "travel_time_s": float(t_sim[i1] - t_sim[i0]) if rested else math.nan,
         "samples": int(i1 - i0 + 1),
-        "accel_compliance_pct": 100.0 * c_true.accel_fraction,
-        "jerk_compliance_pct": 100.0 * c_jerk.jerk_fraction,
-        "jerk_compliance_instant_pct": 100.0 * c_inst.jerk_fraction,
-        "accel_compliance_estimated_pct": 100.0 * c_est.accel_fraction,
-        "jerk_compliance_estimated_pct": 100.0 * c_est.jerk_fraction,
+        "accel_compliance_pct": pct(in_accel),
+        "jerk_compliance_pct": pct(in_jerk),
+        "jerk_compliance_instant_pct": pct(in_inst),
+        "accel_compliance_estimated_pct": pct(in_est_a),
+        "jerk_compliance_estimated_pct": pct(in_est_j),
         "lateral_error_max_m": float(np.max(np.abs(ey))),
         "lateral_error_rms_m": float(np.sqrt(np.mean(ey ** 2))),
         "end_error_m": float(geo.s_end - s[i1]),
@@ -580,18 +688,30 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_traj_wall: float) -> dict:
         "max_abs_j_y_instant": float(np.nanmax(np.abs(jyi[w]))),
         "max_speed_mps": float(np.max(speed[w])),
     })
-    # where the jerk left the OPM (for the report): sample times and values
-    jx_lim, jy_lim = opm.j_x_max, opm.j_y_max
-    bad = [i for i in jw if abs(jx[i]) > jx_lim or abs(jy[i]) > jy_lim]
-    out["jerk_violations"] = [
-        {"t_s": round(float(t_sim[i] - t_sim[i0]), 2), "s_m": round(float(s[i]), 1),
-         "v_mps": round(float(speed[i]), 2), "j_x": round(float(jx[i]), 3),
-         "j_y": round(float(jy[i]), 3)} for i in bad[:20]]
-    out["_series"] = {"t_sim": t_sim - t_sim[i0], "wall": wall, "x": x, "y": y, "speed": speed,
-                      "s": s, "e_y": e_y, "a_x": ax, "a_y": ay, "j_x": jx, "j_y": jy,
-                      "j_x_inst": jxi, "j_y_inst": jyi, "i0": np.array(i0),
-                      "i1": np.array(i1), "est_a": ea, "est_j": ej}
+    if change is not None:
+        out["opm_segments"] = segments
+    # where the acceleration and the jerk left the OPM in force (for the report)
+    bad_a = iw[~in_accel]
+    bad_j = jw[~in_jerk]
+
+    def where(i) -> dict:
+        return {"t_s": round(float(t_sim[i] - t_sim[i0]), 2), "s_m": round(float(s[i]), 1),
+                "v_mps": round(float(speed[i]), 2), "a_x": round(float(ax[i]), 3),
+                "a_y": round(float(ay[i]), 3), "j_x": round(float(jx[i]), 3),
+                "j_y": round(float(jy[i]), 3)}
+    out["accel_violations"] = [where(i) for i in bad_a[:20]]
+    out["jerk_violations"] = [where(i) for i in bad_j[:20]]
+    out["_series"] = {"t_sim": t_sim - t_sim[i0], "stamp": stamp, "x": x, "y": y,
+                      "speed": speed, "s": s, "e_y": e_y, "a_x": ax, "a_y": ay, "j_x": jx,
+                      "j_y": jy, "j_x_inst": jxi, "j_y_inst": jyi, "opm_index": which,
+                      "i0": np.array(i0), "i1": np.array(i1), "est_a": ea, "est_j": ej}
     return out
+
+
+def _lockstep_timeouts(sim_status: Mapping[str, str]) -> dict[str, int]:
+    """mock_vehicle's count of lockstep waits that timed out, per peer."""
+    return {k[len("lockstep_timeouts_"):]: int(v) for k, v in sim_status.items()
+            if k.startswith("lockstep_timeouts_")}
 
 
 # -- the drive --------------------------------------------------------------------------------
@@ -599,21 +719,36 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
               mass_factor: float | None = None, extra_delay: float | None = None,
               timeout_s: float, work_dir: str | os.PathLike, name: str | None = None,
               calibration_s: float = 2.0, settle_s: float = 2.0,
-              start_timeout_s: float = 90.0,
+              start_timeout_s: float = 90.0, sim_time: bool = True,
+              real_time_factor: float = DEFAULT_REAL_TIME_FACTOR,
+              bus: Mapping[str, str] | None = None, netns: bool = True,
+              preference_change: tuple[float, str] | None = None,
+              lockstep_timeout_s: float = 1.0,
               log: Callable[[str], None] | None = None) -> dict:
     """Drive route_file under opm (a preset name, an OPM, five values in FIELDS order or a
     mapping of them) with every node a separate process; return the metrics (module doc).
 
+    sim_time: every node on the simulated time of mock_vehicle's /clock in lockstep (the
+    default); False: every node on the wall clock, the real-time drive.
+    real_time_factor: under sim_time, the most simulated seconds per wall-clock second.
+    bus: python-can interface and channel (default udp_multicast on the namespace's
+    loopback); netns False runs the nodes in this process's network (the vcan0 VM).
+    preference_change: (seconds of simulated time after the plan, preset name): the
+    passenger's request to the preference node during the drive.
+    lockstep_timeout_s: wall-clock seconds mock_vehicle waits for a peer (longer in the VM).
     timeout_s: wall-clock seconds the drive may take from the plan's arrival to rest.
     Raises Unavailable (no network namespace here), Unsupported (extra_delay: the mock has
     no actuator dead time), DriveError (the stack did not come up: no engagement, no plan, a
-    node died before the drive); a drive that starts but does not end well returns its
-    metrics with ``outcome`` saying why."""
+    node died before the drive, a refused preference); a drive that starts but does not end
+    well returns its metrics with ``outcome`` saying why."""
     say = log or (lambda _m: None)
     if extra_delay:
         raise Unsupported("extra actuator delay: mock_vehicle has no dead-time parameter "
                           "(vehicle.yaml models first-order lags only)")
     the_opm, preset_name = _resolve_opm(opm)
+    new_opm = None
+    if preference_change is not None:
+        new_opm, _ = _resolve_opm(preference_change[1])
     route = _route_path(route_file)
     work = Path(work_dir).resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -621,11 +756,16 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"     # the recorder's DDS too
     env = _env(work, domain_id)
-    bus = {"interface": "udp_multicast", "channel": UDP_GROUP}
+    bus = dict(bus or {"interface": "udp_multicast", "channel": UDP_GROUP})
+    clock_params = {"use_sim_time": "true"} if sim_time else {}
 
     mock_params = dict(bus, initial_x=x0, initial_y=y0, initial_yaw=yaw0,
                        ground_truth_rate_hz=SAMPLE_HZ, diagnostics_period=0.5)
-    ctl_params: dict = {"diagnostics_period": 0.2}
+    if sim_time:
+        mock_params.update(publish_clock="true", lockstep="true",
+                           real_time_factor=float(real_time_factor),
+                           lockstep_timeout_s=float(lockstep_timeout_s))
+    ctl_params: dict = dict(clock_params, diagnostics_period=0.2)
     if imu_noise is not None or (mass_factor is not None and mass_factor != 1.0):
         def vehicle_edits(doc):
             if imu_noise is not None:
@@ -641,23 +781,27 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             doc["estimator"]["accel_noise_mps2"] = max(float(imu_noise), 1e-3)
         ctl_params["controller_config"] = str(_write_variant(
             _config("controller.yaml"), work / "controller.yaml", controller_edits))
-    bridge_params = dict(bus, auto_engage="true", diagnostics_period=0.5,
+    bridge_params = dict(bus, **clock_params, auto_engage="true", diagnostics_period=0.5,
                          initial_preset=preset_name if preset_name != "custom" else "road_test")
     route_x, route_y, by_path = _route_points(route)
-    planner_params = {"route_file": "" if by_path else str(route), "closed": "false",
-                      "end": "stop", "diagnostics_period": 0.5}
-    pref_params: dict = {"preset": preset_name, "restore_last": "false",
-                         "state_file": str(work / "preference.yaml")}
+    planner_params = dict(clock_params, route_file="" if by_path else str(route),
+                          closed="false", end="stop", diagnostics_period=0.5)
+    pref_params: dict = dict(clock_params, preset=preset_name, restore_last="false",
+                             state_file=str(work / "preference.yaml"))
     if preset_name == "custom":
         pref_params.update(the_opm.as_dict())
+    from ..control.config import ControllerConfig
+    speed_scale = ControllerConfig.load(_config("controller.yaml")).speed_scale
 
     result: dict = {"name": name or f"{route.stem}-{preset_name}", "route": route.name,
                     "opm": the_opm.as_dict(), "preset": preset_name,
                     "imu_noise": imu_noise, "mass_factor": mass_factor,
-                    "extra_delay": extra_delay, "work_dir": str(work)}
+                    "extra_delay": extra_delay, "work_dir": str(work),
+                    "time_base": "simulated, lockstep" if sim_time else "wall clock",
+                    "bus": f"{bus['interface']} {bus['channel']}"}
 
     t_begin = time.monotonic()
-    ns = NetNamespace.create(prefix="opm_cl_")
+    ns = NetNamespace.create(prefix="opm_cl_") if netns else _HostNetwork()
     result["netns"] = ns.name
     procs: list[_Proc] = []
     rec: _Recorder | None = None
@@ -688,6 +832,16 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         raise DriveError(f"timed out after {timeout:.0f} s waiting for {what}\n" + "\n".join(
             f"--- {p.name} ---\n{p.tail(1500)}" for p in procs))
 
+    def now() -> float:
+        """The drive's clock: simulated time under sim_time, else the wall clock."""
+        return rec.sim_now() if sim_time else time.monotonic()
+
+    def pause(seconds: float, what: str) -> None:
+        """seconds of the drive's clock (simulated: as fast as the stack runs)."""
+        t_end = now() + seconds
+        wait(lambda: now() >= t_end, start_timeout_s + seconds / min(real_time_factor, 1.0),
+             what)
+
     def planner_says(what: str) -> Callable[[], bool]:
         return lambda: what in rec.status("planner: velocity profile").get("_message", "")
 
@@ -698,7 +852,8 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         start("planner", planner_params)
         if by_path:
             start("preference", pref_params)
-        say(f"[{result['name']}] nodes starting in {ns.name}")
+        say(f"[{result['name']}] nodes starting in {ns.name} ({result['time_base']}, "
+            f"{result['bus']})")
         wait(lambda: bool(rec.status("mock_vehicle: sim")) and bool(
             rec.status("controller: tracking")), start_timeout_s,
             "mock_vehicle and controller to come up")
@@ -706,21 +861,21 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
              start_timeout_s, "the planner to come up" + (" with the OPM" if by_path else ""))
         # the bridge last: its auto_engage then meets a settled command stream (a controller
         # still starting up has gaps of 100-300 ms: the bridge's command_stale, latched)
-        time.sleep(settle_s)
+        pause(settle_s, "the stack to settle")
         start("can_bridge", bridge_params)
         wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
              start_timeout_s, "the bridge to engage (auto_engage)")
-        t_engaged = time.monotonic()
         result["startup_s"] = round(time.monotonic() - t_begin, 1)
         say(f"[{result['name']}] engaged after {result['startup_s']} s; OPM {the_opm}")
-        time.sleep(max(calibration_s - (time.monotonic() - t_engaged), 0.0))
+        pause(calibration_s, "the estimator's calibration at standstill")
         if by_path:
             rec.publish_route(route_x, route_y)
         else:
             start("preference", pref_params)
         wait(lambda: bool(rec.trajectories), start_timeout_s, "the planned trajectory")
-        t_traj, cols = rec.trajectories[0]
-        t_traj_wall = time.time() - (time.monotonic() - t_traj)
+        t_traj, t_plan, cols = rec.trajectories[0]
+        t0 = now()
+        lockstep_before = _lockstep_timeouts(rec.status("mock_vehicle: sim"))
         planned = float(cols["t"][-1] - cols["t"][0])
         result["planned_time_s"] = planned
         say(f"[{result['name']}] planned {planned:.1f} s; driving")
@@ -728,12 +883,29 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         outcome = "timeout"
         rest_since = None
         tracked = False         # the controller has reported tracking since the plan came
+        change: dict | None = None
         deadline = t_traj + timeout_s
         while time.monotonic() < deadline:
             dead = [p.name for p in procs if not p.alive()]
             if dead:
                 outcome = f"died: {', '.join(dead)}"
                 break
+            if preference_change is not None and change is None \
+                    and now() - t0 >= preference_change[0]:
+                n_plans = len(rec.trajectories)
+                t_req = rec.sim_now() if sim_time else time.time()
+                ok, reason = rec.set_preset(preference_change[1])
+                if not ok:
+                    raise DriveError(f"the preference node refused {preference_change[1]!r}: "
+                                     f"{reason}")
+                change = {"t": t_req, "preset": preference_change[1], "opm": new_opm,
+                          "plans_before": n_plans, "cols": None}
+                say(f"[{result['name']}] passenger chose {preference_change[1]} at "
+                    f"{now() - t0:.1f} s")
+            if change is not None and change["cols"] is None \
+                    and len(rec.trajectories) > change["plans_before"]:
+                _, change["stamp"], change["cols"] = rec.trajectories[change["plans_before"]]
+                change["arrival"] = rec.sim_now() if sim_time else time.time()
             ctl = rec.status("controller: tracking")
             safety = rec.status("can_bridge: safety")
             if safety.get("state") not in (None, "engaged"):
@@ -743,25 +915,25 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             tracked = tracked or mode == "tracking"
             # (a status from before the plan may still show a start-up stop: judge the
             # controller once it has tracked, or when it has not begun after 5 s)
-            if (tracked or time.monotonic() - t_traj > 5.0) and \
+            if (tracked or now() - t0 > 5.0) and \
                     mode in ("stopping", "stopped") and reason != "trajectory_end":
                 outcome = f"controller {mode}: {reason}"
                 break
             v = math.hypot(rec.truth[-1][4], rec.truth[-1][5]) if rec.truth else math.inf
-            if v < REST_SPEED and time.monotonic() - t_traj > 3.0:
-                rest_since = rest_since or time.monotonic()
+            if v < REST_SPEED and now() - t0 > 3.0:
+                rest_since = rest_since or now()
             else:
                 rest_since = None
             if rest_since is not None and tracked and mode == "stopped" \
                     and reason == "trajectory_end":
                 outcome = "rest_at_end"
                 break
-            if rest_since is not None and tracked and time.monotonic() - rest_since > 3.0 \
+            if rest_since is not None and tracked and now() - rest_since > 3.0 \
                     and mode not in ("tracking", None):
                 outcome = f"at rest, controller {mode} {reason}".strip()
                 break
             time.sleep(0.05)
-        time.sleep(TAIL_S)
+        pause(TAIL_S, "the last samples")
         result["outcome"] = outcome
         result["drive_wall_s"] = round(time.monotonic() - t_traj, 1)
         sim = rec.status("mock_vehicle: sim")
@@ -772,11 +944,28 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         result["stop_reason"] = ctl.get("stop_reason")
         result["sim_overruns"] = int(float(sim.get("overruns", "nan"))) \
             if sim.get("overruns") not in (None, "nan") else None
+        if sim_time:
+            result["real_time_factor_measured"] = sim.get("measured_real_time_factor")
+            result["lockstep_timeouts"] = _lockstep_timeouts(sim)
+            # (a peer silent at its start-up, as the bridge joining DDS, is no harm)
+            result["lockstep_timeouts_driving"] = {
+                k: v - lockstep_before.get(k, 0) for k, v in result["lockstep_timeouts"].items()}
         result["controller_step_us_p99"] = ctl.get("step_us_p99")
+        result["controller_late_measurements"] = ctl.get("late_measurements")
+        result["bridge_rx"] = {k: v for k, v in rec.status("can_bridge: rx").items()
+                               if not k.startswith("_")}
+        result["bridge_tx"] = {k: v for k, v in tx.items() if not k.startswith("_")}
         result["bridge_jitter_p99_ms"] = tx.get("jitter_p99_ms")
         result["events"] = [f"{t - t_traj:+.1f}s {n}: {m}" for t, n, m in rec.events
                             if n.startswith(("controller", "can_bridge: safety"))][-20:]
-        metrics = _metrics(rec, the_opm, cols, t_traj_wall)
+        if change is not None:
+            result["preference_change"] = {
+                "preset": change["preset"], "opm": change["opm"].as_dict(),
+                "requested_s": change["t"] - t_plan,
+                "new_plan": change["cols"] is not None,
+                "new_plan_after_s": (change["arrival"] - change["t"]
+                                     if change["cols"] is not None else None)}
+        metrics = _metrics(rec, the_opm, cols, t_plan, change, speed_scale)
         series = metrics.pop("_series", None)
         result.update(metrics)
         if result.get("reached_end") and outcome != "rest_at_end" \

@@ -18,32 +18,14 @@ import time
 
 import pytest
 
-IFACE = os.environ.get("VCAN_IFACE", "vcan0")
+from vcan_env import IFACE, require_vcan  # noqa: E402  (test/vcan, on sys.path)
+
 RATE_HZ = 100
 N_FRAMES = 200  # 2 s at 100 Hz
 ID_A_TO_B = 0x123  # standard 11-bit identifier
 ID_B_TO_A = 0x18FF1234  # extended 29-bit identifier
 
-
-def _vcan_missing() -> str | None:
-    """Why vcan tests cannot run here, or None if they can."""
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no socket.AF_CAN"
-    if not os.path.exists(f"/sys/class/net/{IFACE}"):
-        return f"no {IFACE} on this machine (make test-vcan boots a VM that has one)"
-    try:
-        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
-            s.bind((IFACE,))
-    except OSError as exc:
-        return f"cannot bind a CAN_RAW socket to {IFACE}: {exc}"
-    return None
-
-
-_missing = _vcan_missing()
-if _missing is not None:
-    if os.environ.get("VCAN_REQUIRED") == "1":
-        pytest.fail(f"run by the vcan harness, but {_missing}", pytrace=False)
-    pytest.skip(_missing, allow_module_level=True)
+require_vcan()
 
 import can  # noqa: E402  (only where vcan0 exists)
 
