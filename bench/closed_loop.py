@@ -1,20 +1,24 @@
-"""The multi-process closed loop (issue 6): real-time drives of the whole stack, every node a
-process of its own (opm_control/tools/closed_loop.py), measured against the ground truth.
+"""The multi-process closed loop (issue 6): drives of the whole stack, every node a process of
+its own (opm_control/tools/closed_loop.py), measured against the ground truth. The nodes run
+on mock_vehicle's simulated time in lockstep (the default: the same drive on a loaded machine;
+up to 2x real time here), or with --real-time on the wall clock.
 
     .venv/bin/python bench/closed_loop.py              # table beside the paper's figures
     .venv/bin/python bench/closed_loop.py --json       # one JSON object {"runs": [...]}
     .venv/bin/python bench/closed_loop.py --quick      # the short route only (~2 min)
     .venv/bin/python bench/closed_loop.py --robustness # + IMU noise, heavier car, delay
+    .venv/bin/python bench/closed_loop.py --real-time  # every node on the wall clock
 
-Default runs, one after another (the drives are real time; ~9-10 min in all here): the
+Default runs, one after another (~9-10 min in all here on the wall clock, less on simulated
+time): the
 1.3 km urban block (config/routes/urban_block.csv, open: start to end, no lap) under the
 cautious, aggressive and road_test presets, and the first 500 m of rural_curvy.csv under
 cautious (the whole 5 km would take 7 min alone). --quick: the 177 m route of the test
 (60 m, a 90 degree turn of R 30 m, 60 m) under aggressive and cautious. --robustness adds,
 on the urban block under cautious (on the short route under aggressive with --quick): IMU
 noise 0.2 m/s^2, a 20 % heavier car (the mock's vehicle_yaml; the controller keeps the
-nominal car), and 50 ms extra actuator delay, which mock_vehicle does not support: reported
-as such, not run. A drive that never left the start (a stale-input stop or a disengagement
+nominal car), and 50 ms extra actuator dead time (mock_vehicle actuator_delay_s; the
+controller is not told). A drive that never left the start (a stale-input stop or a disengagement
 before the car moved) is tried again (--retries, default 1); its failed attempts are listed.
 
 The paper's figures (Bae et al. 2019): jerk compliance 88.3 % (cautious, OPM #1) and 81.4 %
@@ -44,7 +48,7 @@ PAPER_LATERAL_M = 0.05
 KEYS = ("name", "route", "opm", "travel_time_s", "planned_time_s", "accel_compliance_pct",
         "jerk_compliance_pct", "jerk_compliance_estimated_pct", "lateral_error_max_m",
         "lateral_error_rms_m")
-EXTRA = ("outcome", "preset", "imu_noise", "mass_factor", "extra_delay", "samples",
+EXTRA = ("outcome", "time_base", "preset", "imu_noise", "mass_factor", "extra_delay", "samples",
          "jerk_compliance_instant_pct", "accel_compliance_estimated_pct", "end_error_m",
          "max_abs_j_x", "max_abs_j_y", "sim_overruns", "sample_gaps", "jerk_violations",
          "wall_s", "attempts", "failed_attempts", "supported", "reason")
@@ -73,7 +77,7 @@ def runs(args, work: Path) -> list[dict]:
     return plan
 
 
-def drive(spec: dict, work: Path, log, retries: int) -> dict:
+def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True) -> dict:
     """One run; a drive that never left the start (a stop or a disengagement before the car
     moved: see the report of the attempt) is tried again, up to retries times, and every
     failed attempt is listed in the run's failed_attempts."""
@@ -86,7 +90,7 @@ def drive(spec: dict, work: Path, log, retries: int) -> dict:
     for attempt in range(retries + 1):
         try:
             res = run_drive(route, opm, timeout_s=400.0, work_dir=work / f"{name}.{attempt}",
-                            name=name, log=log, **spec)
+                            name=name, log=log, sim_time=sim_time, **spec)
         except Unsupported as exc:
             return {"name": name, "route": route_name, "supported": False, "reason": str(exc),
                     **{k: spec.get(k) for k in ("imu_noise", "mass_factor", "extra_delay")}}
@@ -147,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--quick", action="store_true", help="the 177 m route only")
+    ap.add_argument("--real-time", action="store_true",
+                    help="every node on the wall clock (default: simulated time, lockstep)")
     ap.add_argument("--robustness", action="store_true",
                     help="add IMU noise 0.2, mass x1.2 and 50 ms delay runs")
     ap.add_argument("--only", help="comma-separated substrings of run names to keep")
@@ -162,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     results, t0 = [], time.monotonic()
     try:
         for spec in runs(args, work):
-            results.append(drive(spec, work, log, args.retries))
+            results.append(drive(spec, work, log, args.retries, not args.real_time))
             r = results[-1]
             log(f"[{r['name']}] {r.get('outcome', r.get('reason', ''))}: jerk "
                 f"{_f(r.get('jerk_compliance_pct'), '.1f')} %, lateral max "

@@ -100,6 +100,9 @@ mock_vehicle:
     # the sensors' seed (-1: the seed of vehicle.yaml).
     sensor_noise_scale: 1.0
     sensor_seed: -1
+    # Dead time (s) between a command and the actuators following it, on top of the lags of
+    # vehicle.yaml: robustness runs (bench/closed_loop.py --robustness).
+    actuator_delay_s: 0.0
     # Fault injection, writable at run time (ros2 param set /mock_vehicle mdps_fault true):
     mdps_fault: false           # MDPS reports a fault and stops following
     brake_fault: false          # brake reports a fault and stops following

@@ -137,3 +137,23 @@ def test_gnss_at_its_rate(mock):
         mock.step()
         n += mock.gnss() is not None
     assert n == pytest.approx(P.sensors.gnss.rate_hz, abs=1)
+
+
+def test_actuator_delay_shifts_the_response_by_the_dead_time():
+    """The same throttle step with and without 50 ms of dead time: the delayed car's throttle
+    is the undelayed one's of 50 ms before, and nothing moves during the dead time."""
+    delay = 0.05
+    plain, late = MockVehicle(CODEC, P), MockVehicle(CODEC, P, actuator_delay=delay)
+    trace = {}
+    for name, m in (("plain", plain), ("late", late)):
+        s, out = Sender(m), []
+        for _ in range(40):                    # 40 x 10 ms
+            out.append(s.run(0.01, throttle=0.4).throttle)
+        trace[name] = out
+    n = int(round(delay / 0.01))
+    assert trace["late"][:n - 1] == [0.0] * (n - 1)
+    assert trace["plain"][5] > 0.01
+    for k in range(n, 40):
+        assert trace["late"][k] == pytest.approx(trace["plain"][k - n], abs=2e-3), k
+    with pytest.raises(ValueError, match="actuator_delay"):
+        MockVehicle(CODEC, P, actuator_delay=-0.1)

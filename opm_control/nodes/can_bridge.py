@@ -36,7 +36,7 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
 from .. import topics
-from ..can import COMMAND_KINDS, CanBridge, Kind, Reason, SafetyState
+from ..can import COMMAND_KINDS, FEEDBACK_KINDS, CanBridge, Kind, Reason, SafetyState
 from ..can.bus import BusConfig, BusLink
 from ..opm import preset
 from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, pedals_msg, steering_msg,
@@ -79,6 +79,9 @@ CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 SIM_CATCH_UP = 5
 #: s: simulated instants closer than this are the same instant.
 SIM_TIME_EPS = 1e-6
+#: Under use_sim_time, wall-clock s a tick waits for the reader thread to take the feedback
+#: of the slot before (see _await_reader).
+READER_WAIT_S = 0.05
 #: /clock messages remembered to stamp frames by their arrival (at 100 Hz: 0.64 s).
 CLOCK_HISTORY = 64
 #: auto_engage waits for this long a stretch of healthy feedback, s.
@@ -114,6 +117,9 @@ class CanBridgeNode(Node):
                                             LongitudinalMap(vehicle), cfg["can_yaml"] or None)
         codec = self.bridge.codec
         self._period = 1.0 / max(codec.rate_hz(k) for k in COMMAND_KINDS)
+        # the feedback that comes every slot (the reader's pace under sim time)
+        self._per_slot = [k for k in FEEDBACK_KINDS
+                          if codec.period_s(k) <= self._period + SIM_TIME_EPS]
         self._frame = str(cfg["base_frame"])
         imu = vehicle.sensors.imu
         self._imu_std = (imu.accel_noise_std, imu.yaw_rate_noise_std)
@@ -361,8 +367,29 @@ class CanBridgeNode(Node):
             if now - due >= period:
                 with self._lock:
                     self._late_ticks += 1        # a slot filled after /clock passed it
+            self._await_reader(due)
             self._tick(due)
             due += period
+
+    def _await_reader(self, due: float) -> None:
+        """Under sim time: before the tick of slot ``due``, give the reader thread up to
+        READER_WAIT_S (wall clock) to take the every-slot feedback of the slot before, if it
+        came in the slot before that. The simulation sent those frames before this /clock;
+        a reader thread that the process starves of CPU (measured with the load at 4x the
+        cores) has them only in the socket, and the tick would judge them missing: a
+        feedback timeout that is the host's, not the car's. Frames that do not come are
+        still judged missing, READER_WAIT_S later."""
+        want = due - self._period - SIM_TIME_EPS
+        deadline = time.monotonic() + READER_WAIT_S
+        while True:
+            with self._lock:
+                checkers = self.bridge.rx.monitor.checkers
+                behind = [k for k in self._per_slot if k in checkers
+                          and checkers[k].last_accepted is not None
+                          and want - self._period <= checkers[k].last_accepted < want]
+            if not behind or time.monotonic() >= deadline or self._stop.is_set():
+                return
+            time.sleep(0.0005)
 
     def _tick(self, now: float | None = None) -> None:
         if now is None:

@@ -80,6 +80,7 @@ DESCRIPTIONS = {
     "base_frame": "child_frame_id of the odometry, frame_id of the accelerations",
     "sensor_noise_scale": "factor on every sensor noise and bias of vehicle.yaml (0: exact)",
     "sensor_seed": "sensor noise seed; -1: the seed of vehicle.yaml",
+    "actuator_delay_s": "s of dead time before the actuators follow a command (robustness)",
     "diagnostics_period": "s between /diagnostics messages",
 }
 #: Writable at run time: name -> (description, lowest, highest) (None: a bool).
@@ -147,7 +148,7 @@ class MockVehicleNode(Node):
         params = VehicleParams.load(cfg["vehicle_yaml"] or None)
         params = replace(params, sensors=scaled_sensors(
             params.sensors, float(cfg["sensor_noise_scale"]), int(cfg["sensor_seed"])))
-        self.mock = MockVehicle(codec, params)
+        self.mock = MockVehicle(codec, params, actuator_delay=float(cfg["actuator_delay_s"]))
         self.mock.reset(x=float(cfg["initial_x"]), y=float(cfg["initial_y"]),
                         yaw=float(cfg["initial_yaw"]), vx=float(cfg["initial_speed"]))
         rate = params.integration.rate_hz

@@ -63,18 +63,27 @@ negative past it; ``reached_end``: at rest within 2 m of it), both included:
   time_from_start at its end (the controller re-times the plan by config speed_scale, so it
   can be no shorter than planned_time_s / speed_scale).
 
-Time base of the samples: consecutive ground-truth messages are exactly 20 model steps
-(0.1 s) of simulated time apart, so the sample times are k * 0.1 s (the stamps are the mock's
-wall clock, which jitters by its publishing; a gap of a lost message is detected from the
-stamps and the jerk across it left out, counted in ``sample_gaps``). The estimates are matched
-to a sample by wall-clock stamp (the controller and the mock share the host's clock).
+Time base: with ``sim_time`` (the default) every node runs on mock_vehicle's /clock in
+lockstep (docs/nodes.md#mock_vehicle), the waits of the sequence above are in simulated time,
+and the stamps are simulated time; without it, the wall clock. Consecutive ground-truth
+messages are exactly 20 model steps (0.1 s) of simulated time apart, so the sample times are
+k * 0.1 s (on the wall clock the stamps jitter by the publishing; a gap of a lost message is
+detected from the stamps and the jerk across it left out, counted in ``sample_gaps``). The
+estimates are matched to a sample by stamp.
+
+A change of preference (``preference_change``): the recorder sets the preference node's
+preset by its set_parameters_atomically service, as the passenger's CLI does. Compliance is
+then judged against the OPM in force at each sample: the first until the request, the more
+lenient of both (OPM.lenient) until the new plan's last sample outside the new OPM (re-timed
+by speed_scale, or the new plan's arrival if later) plus TRANSITION_MARGIN_S, the new one
+after; ``opm_segments`` gives the figures of each.
 
 Robustness options: ``imu_noise`` (m/s^2, the IMU accelerometer's white noise instead of
 vehicle.yaml's; the controller's estimator is told, as in control/sim.py), ``mass_factor``
 (the true car's mass and yaw inertia times this; the controller and the bridge keep the
 nominal car): both through YAML copies in work_dir given to mock_vehicle (vehicle_yaml) and the
-controller (controller_config). ``extra_delay`` (actuator dead time): mock_vehicle has no
-such parameter, so run_drive raises Unsupported rather than fake it.
+controller (controller_config). ``extra_delay``: actuator dead time of the mock
+(mock_vehicle actuator_delay_s; the controller is not told).
 
 No pytest here; the test (test/test_closed_loop.py) and the bench (bench/closed_loop.py) call
 run_drive.
@@ -737,14 +746,13 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     passenger's request to the preference node during the drive.
     lockstep_timeout_s: wall-clock seconds mock_vehicle waits for a peer (longer in the VM).
     timeout_s: wall-clock seconds the drive may take from the plan's arrival to rest.
-    Raises Unavailable (no network namespace here), Unsupported (extra_delay: the mock has
-    no actuator dead time), DriveError (the stack did not come up: no engagement, no plan, a
+    extra_delay: s of actuator dead time in the mock (the controller is not told).
+    Raises Unavailable (no network namespace here), DriveError (the stack did not come up: no engagement, no plan, a
     node died before the drive, a refused preference); a drive that starts but does not end
     well returns its metrics with ``outcome`` saying why."""
     say = log or (lambda _m: None)
-    if extra_delay:
-        raise Unsupported("extra actuator delay: mock_vehicle has no dead-time parameter "
-                          "(vehicle.yaml models first-order lags only)")
+    if extra_delay is not None and not extra_delay >= 0.0:
+        raise ValueError(f"extra_delay: must be >= 0 s, got {extra_delay}")
     the_opm, preset_name = _resolve_opm(opm)
     new_opm = None
     if preference_change is not None:
@@ -760,7 +768,8 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     clock_params = {"use_sim_time": "true"} if sim_time else {}
 
     mock_params = dict(bus, initial_x=x0, initial_y=y0, initial_yaw=yaw0,
-                       ground_truth_rate_hz=SAMPLE_HZ, diagnostics_period=0.5)
+                       ground_truth_rate_hz=SAMPLE_HZ, diagnostics_period=0.5,
+                       actuator_delay_s=float(extra_delay or 0.0))
     if sim_time:
         mock_params.update(publish_clock="true", lockstep="true",
                            real_time_factor=float(real_time_factor),

@@ -14,6 +14,9 @@ with the current sim time unless ``now`` is given.
 """
 from __future__ import annotations
 
+import math
+from collections import deque
+
 from dataclasses import dataclass
 
 from ..can.checksum import CounterGen
@@ -43,7 +46,16 @@ class Faults:
 
 class MockVehicle:
     def __init__(self, codec: Codec, params: VehicleParams | None = None,
-                 model: VehicleModel | None = None, sensors: SensorSuite | None = None):
+                 model: VehicleModel | None = None, sensors: SensorSuite | None = None,
+                 actuator_delay: float = 0.0):
+        """actuator_delay: s of dead time between a command taking effect here and the
+        actuators following it (robustness runs; the lags of vehicle.yaml come after it)."""
+        if not (actuator_delay >= 0.0 and math.isfinite(actuator_delay)):
+            raise ValueError(f"actuator_delay: must be a finite number >= 0, got {actuator_delay}")
+        self.actuator_delay = float(actuator_delay)
+        self._delayed: deque = deque()     # (due time, ActuatorCommand)
+        self._applied = ActuatorCommand(steering_angle=0.0, throttle=0.0, brake=0.0,
+                                        steer_enable=False)
         self.codec = codec
         self.params = params if params is not None else VehicleParams.load()
         self.model = model if model is not None else VehicleModel(self.params)
@@ -128,7 +140,14 @@ class MockVehicle:
                                throttle=throttle, brake=brake, steer_enable=self.mdps_active)
 
     def step(self) -> VehicleState:
-        return self.model.step(self.actuator_command())
+        cmd = self.actuator_command()
+        if self.actuator_delay > 0.0:
+            # the command of now acts actuator_delay later (until then the one from before)
+            self._delayed.append((self.t + self.actuator_delay, cmd))
+            while self._delayed and self._delayed[0][0] <= self.t + 1e-9:
+                self._applied = self._delayed.popleft()[1]
+            cmd = self._applied
+        return self.model.step(cmd)
 
     def advance(self, duration: float) -> VehicleState:
         for _ in range(int(round(duration / self.dt))):
