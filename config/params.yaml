@@ -89,6 +89,9 @@ mock_vehicle:
     # lockstep_timeout_s (wall clock) is taken as gone until it shows again.
     lockstep: false
     lockstep_timeout_s: 1.0
+    # Peers (comma-separated: can_bridge, controller) the simulation waits for from its first
+    # /clock, however long they take to start (then as above). Empty: each once it shows.
+    lockstep_expect: ""
     # Rate of /clock (Hz of simulated time; the bridge's 100 Hz ticks follow it).
     clock_rate_hz: 100.0
     # Rate of /sim/ground_truth, /sim/ground_truth_accel and /sim/ground_truth_jerk (Hz of

@@ -21,7 +21,10 @@ of that instant, so a drive is the same on a fast host, a loaded one and an emul
 
 A peer is waited for once it has shown itself (a frame, a command); when it has not answered
 within lockstep_timeout_s it is taken as gone (counted, logged) until it shows again, so a
-node that died or was never started cannot freeze the car's world.
+node that died or was never started cannot freeze the car's world. The peers of
+lockstep_expect are waited for from the first /clock on, however long they take to start
+(the bridge: its first frame; the controller: its /control/command publisher), so the
+simulation does not run ahead, burning the CPU the starting nodes need.
 """
 from __future__ import annotations
 
@@ -74,6 +77,8 @@ DESCRIPTIONS = {
     "lockstep": "with publish_clock: after each /clock wait for the bridge's command frame "
                 "and the controller's command of that instant",
     "lockstep_timeout_s": "wall-clock s a peer may take to answer before it is taken as gone",
+    "lockstep_expect": "comma-separated peers (can_bridge, controller) waited for from the "
+                       "first /clock on, however long they take to start",
     "clock_rate_hz": "rate of /clock, Hz of simulated time (at most the model rate)",
     "ground_truth_rate_hz": "rate of /sim/ground_truth*, Hz of simulated time",
     "world_frame": "frame_id of the odometry poses",
@@ -187,6 +192,14 @@ class MockVehicleNode(Node):
         self._ctl_stamp = -math.inf          # s, stamp of the newest /control/command
         self._ctl_period = ControllerConfig.load(None).dt
         self._peers = {"can_bridge": False, "controller": False}   # shown, not gone
+        expect = [p.strip() for p in str(cfg["lockstep_expect"]).split(",") if p.strip()]
+        unknown = sorted(set(expect) - set(self._peers))
+        if unknown:
+            raise ValueError(f"lockstep_expect: unknown peers {unknown} (peers: "
+                             f"{', '.join(self._peers)})")
+        if expect and not self._lockstep:
+            raise ValueError("lockstep_expect: needs lockstep")
+        self._expected = set(expect)         # not yet shown: no timeout for them
         self._lock_waits = {k: 0 for k in self._peers}              # slots waited for
         self._lock_timeouts = {k: 0 for k in self._peers}
         self._lock_wait_s = 0.0              # wall-clock s spent waiting, all peers
@@ -283,14 +296,19 @@ class MockVehicleNode(Node):
         if self._lockstep and frame.arbitration_id == self._cmd_id:
             with self._sync:
                 self._cmd_frames += 1
-                self._peers["can_bridge"] = True
-                self._sync.notify_all()
+                self._shown("can_bridge")
 
     def _on_command(self, msg: JointState) -> None:
         with self._sync:
             self._ctl_stamp = max(self._ctl_stamp, time_from_msg(msg.header.stamp))
-            self._peers["controller"] = True
-            self._sync.notify_all()
+            self._shown("controller")
+
+    def _shown(self, peer: str) -> None:           # with self._sync held
+        if peer in self._expected:
+            self._expected.discard(peer)
+            self.get_logger().info(f"lockstep: {peer} is up")
+        self._peers[peer] = True
+        self._sync.notify_all()
 
     def _await_peers(self, t: float, frames_before: int) -> None:
         """Wait until the bridge has sent its command frame after /clock t and the controller
@@ -308,11 +326,20 @@ class MockVehicleNode(Node):
                     missing.append("can_bridge")
                 if self._peers["controller"] and self._ctl_stamp < ctl_due:
                     missing.append("controller")
-                if not missing:
+                if "controller" in self._expected and self.count_publishers(
+                        topics.CONTROL_COMMAND) > 0:
+                    # up (its publisher exists); its first command needs simulated time to
+                    # reach its first period, so from here it is waited for once it commands
+                    self._expected.discard("controller")
+                    self.get_logger().info("lockstep: controller is up")
+                if not missing and not self._expected:
                     break
                 waited.update(missing)
                 left = deadline - time.monotonic()
-                if left <= 0:
+                if self._expected:             # still starting: no deadline
+                    deadline = time.monotonic() + self._lockstep_timeout
+                    left = LOCKSTEP_REPEAT_S
+                elif left <= 0:
                     for peer in missing:
                         self._peers[peer] = False
                         self._lock_timeouts[peer] += 1
@@ -435,6 +462,7 @@ class MockVehicleNode(Node):
             sim = dict(t=s.t, steps=self._steps, real_time_factor=self._rtf,
                        measured_real_time_factor=self._rtf_measured, overruns=self._overruns,
                        publish_clock=self._publish_clock, lockstep=self._lockstep,
+                       lockstep_expecting=",".join(sorted(self._expected)),
                        lockstep_wait_s=self._lock_wait_s,
                        **{f"lockstep_{k}": v for k, v in self._peers.items()},
                        **{f"lockstep_waits_{k}": v for k, v in self._lock_waits.items()},
