@@ -32,6 +32,21 @@ planner:
     state_timeout: 0.5
     # Replan from the measured speed when it differs from the plan by more than this (m/s).
     speed_tolerance: 1.0
+    # A replan on the same route (a new OPM) starts where the last plan has the car this long
+    # (s, of the node's clock) after the request, and is published stitched to the last plan
+    # (the last plan from just behind the car up to that start, then the new one), so the
+    # controller's reference stays continuous. It must exceed the replan's solve time, or
+    # the car passes the start before the plan arrives (logged, counted as seam_passed on
+    # /diagnostics); the node lengthens it to 1.5 x the longest request-to-publication time
+    # of its last 5 plans (at most 4 s). Measured in the closed-loop bench (sim time, a
+    # shared 2-core machine, load average 3-7): a replan to a gentler OPM arrives 0.6-1.0 s
+    # after the request (0.25-0.6 s of wall time); on a starved machine (load 9-11) the same
+    # solve took up to 3.9 s. 0: plan from the car's state at the request, no stitching.
+    replan_lookahead_s: 1.5
+    # After a plan, build the NLP sizes not built yet, one at a time while idle (a request
+    # comes first), nearest to the plan's size first: a replan then does not spend most of
+    # its time building one (0.1 of its 0.15 s on a quiet machine). About 2.6 s of CPU once.
+    prebuild_nlps: true
     diagnostics_period: 1.0
 
 can_bridge:

@@ -1,5 +1,6 @@
 """The `planner` node as a separate process: an OPM in, a trajectory out; a new OPM gives a
-replan that continues the first one; a bad reference path keeps the last good trajectory."""
+replan stitched to the first one (the first plan up to replan_lookahead_s after the request,
+then the new one); a bad reference path keeps the last good trajectory."""
 import threading
 
 import numpy as np
@@ -13,6 +14,7 @@ from trajectory_msgs.msg import MultiDOFJointTrajectory
 from opm_control import topics
 from opm_control.opm import preset
 from opm_control.ros.convert import trajectory_arrays, xy_to_path
+from opm_control.ros.params import defaults
 from opm_control.ros.qos import LATCHED
 
 pytestmark = pytest.mark.ros
@@ -70,29 +72,61 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     held(first, preset("cautious"))
     assert first["t"][-1] > 20.0
 
-    # the passenger picks a sportier style while the plan runs: a continuous replan
+    # the passenger picks a sportier style while the plan runs (no odometry here: the planner
+    # has the car where the first plan has it by its clock): a replan stitched to the first
+    # plan, which it continues without a step
+    t1 = traj.msgs[0].header.stamp.sec * 1e9 + traj.msgs[0].header.stamp.nanosec
+    client.wait_for(lambda: client.node.get_clock().now().nanoseconds - t1 > 3e9, timeout=10,
+                    what="3 s of the first plan")
+    t_change = client.node.get_clock().now().nanoseconds
     res = client.call(SetParametersAtomically, "/opm_preference/set_parameters_atomically",
                       SetParametersAtomically.Request(parameters=[
                           Parameter("preset", value="aggressive").to_parameter_msg()]))
     assert res.result.successful
-    t_change = client.node.get_clock().now().nanoseconds
     client.wait_for(lambda: len(traj) >= 2, timeout=60, what="replan")
     msg = traj.last()
     second = trajectory_arrays(msg)
     held(second, preset("aggressive"))
-    # it starts where the first plan had the car when the replan was made, at its speed and
-    # acceleration (no step)
-    t_from_first = (msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec
-                    - (traj.msgs[0].header.stamp.sec * 1e9 + traj.msgs[0].header.stamp.nanosec)
-                    ) * 1e-9
-    assert 0.0 < t_from_first < (t_change - traj.msgs[0].header.stamp.sec * 1e9) * 1e-9 + 10
-    v_then = np.interp(t_from_first, first["t"], first["v"])
-    a_then = np.interp(t_from_first, first["t"], first["a_x"])
-    x_then = np.interp(t_from_first, first["t"], first["x"])
-    assert second["v"][0] == pytest.approx(v_then, abs=0.05)
-    assert second["a_x"][0] == pytest.approx(a_then, abs=0.05)
-    assert second["x"][0] == pytest.approx(x_then, abs=0.5)
+    # its stamp is the time the car is at its first point, a point of the first plan just
+    # behind the car (1 m): so it is the first plan's time of that point
+    t_from_first = (msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec - t1) * 1e-9
+    t_req = (t_change - t1) * 1e-9
+    v_req = np.interp(t_req, first["t"], first["v"])
+    assert t_req - 1.0 / v_req - 1.0 < t_from_first < t_req
+    i0 = int(np.argmin(np.abs(first["t"] - t_from_first)))
+    assert first["t"][i0] == pytest.approx(t_from_first, abs=1e-6)
+    assert second["x"][0] == pytest.approx(first["x"][i0], abs=1e-6)
+    # up to the seam, replan_lookahead_s after the request, it is the first plan (same
+    # speed, acceleration and time); after it the sportier plan
+    lookahead = defaults("planner")["replan_lookahead_s"]
+    assert lookahead > 0
+    before = second["t"] + t_from_first < t_req + lookahead - 0.05
+    assert before.sum() >= 3
+    for col in ("x", "v", "a_x"):
+        np.testing.assert_allclose(second[col][before], np.interp(
+            second["t"][before] + t_from_first, first["t"], first[col]), atol=0.02)
+    # no step anywhere, the seam included: speed and acceleration change within the
+    # (more lenient) aggressive limits from point to point
+    dt = np.diff(second["t"])
+    assert np.all(dt > 0)
+    agg = preset("aggressive")
+    a_meas = np.diff(second["v"]) / dt
+    assert agg.a_x_min * 1.05 < a_meas.min() and a_meas.max() < agg.a_x_max * 1.05
+    assert np.max(np.abs(np.diff(second["a_x"]) / dt)) < agg.j_x_max * 1.05
     assert second["t"][-1] + t_from_first < first["t"][-1]        # sportier: sooner there
+
+    def stitched_reported():
+        if not len(diags):
+            return False
+        kv = {v.key: v.value for v in diags.last().status[0].values}
+        return kv.get("stitched") == "1" and kv.get("plans") == "2"
+
+    client.wait_for(stitched_reported, timeout=20, what="the stitched replan on /diagnostics")
+    kv = {v.key: v.value for v in diags.last().status[0].values}
+    assert kv["seam_passed"] == "0" and kv["last_start"] == "stitch"
+    # the lookahead is the parameter, or longer after slow plans (1.5 x the latency)
+    assert lookahead <= float(kv["lookahead_s"]) <= max(lookahead, 4.0)
+    assert 0.0 < float(kv["replan_latency_s"]) < float(kv["lookahead_s"])
 
     # a reference path that cannot be planned on: refused, the last trajectory stays
     bad = xy_to_path([1.0, 1.0], [2.0, 2.0], [0.0, 0.0], msg.header.stamp, "map")

@@ -1,15 +1,19 @@
 """Node `planner`: the minimum-time velocity profile along the route under the active OPM
 (docs/nodes.md#planner; core: opm_control/planning/).
 
-It plans when the first OPM arrives, and replans from the vehicle's current state when the
-passenger changes the OPM or a new reference path arrives. Solves run in a worker thread, so
-the executor keeps serving; a failed solve keeps the last good trajectory and says why on
-/diagnostics.
+It plans when the first OPM arrives, and replans when the passenger changes the OPM or a new
+reference path arrives. A replan on the same route starts where the last plan has the car
+replan_lookahead_s after the request and is published stitched to the last plan (from just
+behind the car to that start: opm_control/planning/stitch.py), so the trajectory the controller
+follows stays continuous; otherwise it starts from the vehicle's current state. Solves run in
+a worker thread, so the executor keeps serving; a failed solve keeps the last good trajectory
+and says why on /diagnostics.
 """
 from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +31,7 @@ from ..paths import config_path
 from ..planning.errors import PlanningError
 from ..planning.projection import project
 from ..planning.route import Route
+from ..planning.stitch import Start, choose_start, stitch, time_at
 from ..planning.velocity import PlannerConfig, Profile, VelocityPlanner
 from ..ros.convert import (opm_from_msg, path_to_xy, profile_to_trajectory,
                            xy_to_path)
@@ -35,6 +40,16 @@ from ..ros.qos import LATCHED, STREAM
 from ..ros.runner import run
 
 KMH = 1.0 / 3.6
+#: m of the last plan kept behind the car in a stitched trajectory, so that the controller
+#: projects the car inside it (not before its first point)
+BEHIND_M = 1.0
+#: The lookahead of a stitched replan is at least this times the longest request-to-publication
+#: time of the last LATENCY_PLANS plans (node clock; a loaded machine, or simulated time
+#: running faster than the wall clock, lengthens it; the share of a solve spent building NLPs,
+#: once per size, left out), at most LOOKAHEAD_CAP_S unless replan_lookahead_s is longer.
+LATENCY_FACTOR = 1.5
+LATENCY_PLANS = 5
+LOOKAHEAD_CAP_S = 4.0
 
 DESCRIPTIONS = {
     "route_file": "route CSV (x,y[,speed_limit]); relative names are under config/routes/; "
@@ -47,6 +62,11 @@ DESCRIPTIONS = {
     "state_timeout": "odometry older than this (s) is not used as the current state",
     "speed_tolerance": "replan from the measured speed when it differs from the plan by "
                        "more than this, m/s",
+    "replan_lookahead_s": "a replan on the same route starts where the last plan has the car "
+                          "this long (s) after the request, and is stitched to the last plan; "
+                          "must exceed the solve time; 0: start at the car",
+    "prebuild_nlps": "after a plan, build the NLP sizes not built yet while idle, nearest "
+                     "to the plan's size first (a replan then builds none)",
     "diagnostics_period": "seconds between /diagnostics messages",
 }
 
@@ -64,6 +84,9 @@ class PlannerNode(Node):
         cfg = declare_from_config(self, DESCRIPTIONS, section="planner")
         if cfg["end"] not in ("stop", "free"):
             raise ValueError(f"end: must be 'stop' or 'free', got {cfg['end']!r}")
+        if not float(cfg["replan_lookahead_s"]) >= 0.0:
+            raise ValueError(f"replan_lookahead_s: must be >= 0, got "
+                             f"{cfg['replan_lookahead_s']!r}")
         self._cfg = cfg
         self._planner = VelocityPlanner(PlannerConfig(ds=float(cfg["ds"]),
                                                       v_max=float(cfg["v_max_kmh"]) * KMH))
@@ -75,7 +98,11 @@ class PlannerNode(Node):
         self._odom: tuple[int, float, float, float] | None = None  # (stamp ns, x, y, v)
         self._pending: str | None = None
         self._plan: _Plan | None = None
-        self._stats = {"plans": 0, "failures": 0, "last_error": "", "status": "waiting"}
+        self._stats = {"plans": 0, "failures": 0, "last_error": "", "status": "waiting",
+                       "stitched": 0, "seam_passed": 0, "replan_latency_s": float("nan"),
+                       "lookahead_s": float("nan"), "start": ""}
+        self._latencies: deque[float] = deque(maxlen=LATENCY_PLANS)   # s, node clock
+        self._warm_todo: list[int] = []     # NLP sizes to build while idle
         self._running = True
 
         self._pub_traj = self.create_publisher(MultiDOFJointTrajectory, topics.TRAJECTORY,
@@ -140,44 +167,146 @@ class PlannerNode(Node):
         self._wake.notify()
 
     # -- the worker -----------------------------------------------------------------------------
+    def _ready(self) -> bool:
+        return self._pending is not None and self._opm is not None and self._route is not None
+
     def _work(self) -> None:
         while True:
+            warm = None
             with self._lock:
-                while self._running and (self._pending is None or self._opm is None
-                                         or self._route is None):
+                while self._running and not self._ready():
+                    if self._warm_todo:
+                        warm = self._warm_todo.pop(0)
+                        break
                     self._wake.wait(0.5)
                 if not self._running:
                     return
-                why, self._pending = self._pending, None
-                route, opm, odom, prev = self._route, self._opm, self._odom, self._plan
-            now_ns = self.get_clock().now().nanoseconds
-            s0, v0, a0 = self._start_state(route, prev, odom, now_ns)
-            try:
-                # a gentler OPM chosen just before a turn that cannot be driven within it:
-                # the core eases over with the previous OPM and flags started_outside
-                fallback = prev.profile.opm if prev is not None else None
-                profile = self._planner.plan(route, opm, v0=v0, a0=a0, s0=s0,
-                                             end=self._cfg["end"], fallback_opm=fallback)
-            except (PlanningError, ValueError) as exc:
-                self._fail(f"plan failed ({why}); keeping the last trajectory: {exc}")
+                if warm is None:
+                    why, self._pending = self._pending, None
+                    route, opm, odom, prev = self._route, self._opm, self._odom, self._plan
+            if warm is not None:
+                # idle: build one more NLP size (~0.1 s each), so that a replan, which often
+                # needs a size the last plan did not, does not build it while the car waits
+                self._planner.warm_up([warm])
                 continue
-            plan = _Plan(profile, route, now_ns)
+            try:
+                self._replan(why, route, opm, odom, prev)
+            except Exception as exc:  # noqa: BLE001 - the worker must survive a bad replan
+                self._fail(f"plan failed ({why}) unexpectedly; keeping the last trajectory: "
+                           f"{type(exc).__name__}: {exc}")
+
+    def _replan(self, why: str, route: Route, opm: OPM,
+                odom: tuple[int, float, float, float] | None, prev: _Plan | None) -> None:
+        """One (re)plan from the inputs taken under the lock; publishes, or reports why not."""
+        now_ns = self.get_clock().now().nanoseconds
+        start = self._choose_start(route, prev, odom, now_ns)
+        if start.stitch:
+            s0 = start.s % route.length if route.closed else start.s
+            v0, a0 = start.v, start.a
+        else:
+            s0, v0, a0 = self._start_state(route, prev, odom, now_ns)
+        try:
+            # a gentler OPM chosen just before a turn that cannot be driven within it:
+            # the core eases over with the previous OPM and flags started_outside
+            fallback = prev.profile.opm if prev is not None else None
+            profile = self._planner.plan(route, opm, v0=v0, a0=a0, s0=s0,
+                                         end=self._cfg["end"], fallback_opm=fallback)
+        except (PlanningError, ValueError) as exc:
+            self._fail(f"plan failed ({why}); keeping the last trajectory: {exc}")
+            return
+        done_ns = self.get_clock().now().nanoseconds
+        stamp_ns, note, passed = now_ns, "", False
+        if start.stitch:
             with self._lock:
-                self._plan = plan
-                self._stats["plans"] += 1
-                self._stats["status"] = profile.status
-            stamp = Time(nanoseconds=now_ns).to_msg()
-            frame = self._cfg["frame_id"]
-            self._pub_traj.publish(profile_to_trajectory(profile, stamp, frame))
-            self._pub_path.publish(xy_to_path(profile.x, profile.y, profile.heading, stamp,
-                                              frame))
-            note = (f", started outside the OPM ({', '.join(profile.outside_reasons)}); inside "
-                    f"from s={profile.inside_from_s:.0f} m" if profile.started_outside else "")
-            self.get_logger().info(
-                f"planned ({why}) from s={s0:.1f} m v={v0:.2f} m/s a={a0:.2f} m/s^2: "
+                odom_now = self._odom
+            s_car, _, t_car, at_ns = self._car_on(route, prev, odom_now, done_ns)
+            try:
+                profile = stitch(prev.profile, profile, start.s, s_car - BEHIND_M,
+                                 route.length if route.closed else None)
+            except PlanningError as exc:
+                self._fail(f"plan failed ({why}): cannot join it to the last "
+                           f"trajectory: {exc}")
+                return
+            # the stamp is the time the car is at the first point: at at_ns it was at
+            # plan time t_car of the last plan, the first point is at t0_prev
+            stamp_ns = at_ns - int((t_car - profile.info["t0_prev"]) * 1e9)
+            note = (f", stitched at s={start.s:.1f} m ({start.s - s_car:.1f} m ahead of "
+                    f"the car)")
+            passed = s_car >= start.s
+            if passed:
+                note = (f", the car passed the planned start by {s_car - start.s:.1f} m "
+                        f"during the solve (replan_lookahead_s too short)")
+        plan = _Plan(profile, route, stamp_ns)
+        with self._lock:
+            self._plan = plan
+            if self._cfg["prebuild_nlps"]:
+                self._warm_todo = self._planner.unbuilt_sizes(near=profile.nodes)
+            # (without the share of building NLPs, which happens once per size)
+            built = min(profile.build_time_s / max(profile.solve_time_s, 1e-9), 1.0)
+            self._latencies.append((done_ns - now_ns) * 1e-9 * (1.0 - built))
+            self._stats["plans"] += 1
+            self._stats["status"] = profile.status
+            self._stats["start"] = start.reason
+            if prev is not None:
+                self._stats["replan_latency_s"] = (done_ns - now_ns) * 1e-9
+                self._stats["lookahead_s"] = start.lookahead
+            if start.stitch:
+                self._stats["stitched"] += 1
+                self._stats["seam_passed"] += int(passed)
+        stamp = Time(nanoseconds=stamp_ns).to_msg()
+        frame = self._cfg["frame_id"]
+        self._pub_traj.publish(profile_to_trajectory(profile, stamp, frame))
+        self._pub_path.publish(xy_to_path(profile.x, profile.y, profile.heading, stamp,
+                                          frame))
+        if profile.started_outside:
+            note += (f", started outside the OPM ({', '.join(profile.outside_reasons)}); "
+                     f"inside from s={profile.inside_from_s:.0f} m")
+        text = (f"planned ({why}) from s={s0:.1f} m v={v0:.2f} m/s a={a0:.2f} m/s^2: "
                 f"{profile.length_m:.0f} m in {profile.travel_time_s:.1f} s, solved in "
-                f"{profile.solve_time_s * 1e3:.0f} ms{note}")
-            self._publish_diagnostics()
+                f"{profile.solve_time_s * 1e3:.0f} ms "
+                f"({'+'.join(profile.info.get('attempts', []))}){note}")
+        # (rclpy wants one severity per call site)
+        if passed:
+            self.get_logger().warning(text)
+        else:
+            self.get_logger().info(text)
+        self._publish_diagnostics()
+
+    def _car_on(self, route: Route, prev: _Plan | None,
+                odom: tuple[int, float, float, float] | None,
+                now_ns: int) -> tuple[float | None, float | None, float, int]:
+        """(arc length on the last plan's profile, measured speed, plan time there, clock
+        time of that position) of the car: its position projected on the route if the
+        odometry is fresh (at the odometry's stamp), else where the last plan has it now
+        (speed None). (None, None, nan, now) without a last plan on this route."""
+        if prev is None or prev.route is not route:
+            return None, None, float("nan"), now_ns
+        p = prev.profile
+        if odom is not None and (now_ns - odom[0]) * 1e-9 <= self._cfg["state_timeout"]:
+            s, _ = project(route.s, route.x, route.y, odom[1], odom[2], route.closed,
+                           route.length)
+            if route.closed:   # the profile's s runs on past one lap: the lap it is on
+                base = float(p.s[0]) - 5.0
+                s = base + (s - base) % route.length
+            return s, odom[3], time_at(p, s), odom[0]
+        t = float(p.t[0]) + max(0.0, (now_ns - prev.stamp_ns) * 1e-9)
+        return float(np.interp(t, p.t, p.s)), None, t, now_ns
+
+    def _choose_start(self, route: Route, prev: _Plan | None,
+                      odom: tuple[int, float, float, float] | None, now_ns: int) -> Start:
+        """Stitch to the last plan (its state a lookahead ahead of the car), or not. The
+        lookahead is replan_lookahead_s, or LATENCY_FACTOR times the longest recent
+        request-to-publication time if that is longer (capped)."""
+        lookahead = float(self._cfg["replan_lookahead_s"])
+        if prev is None or lookahead <= 0.0:
+            return Start(False, "no previous plan" if prev is None else "lookahead 0")
+        with self._lock:
+            recent = max(self._latencies, default=0.0)
+        lookahead = max(lookahead, min(LATENCY_FACTOR * recent, LOOKAHEAD_CAP_S))
+        s_car, v_car, _, _ = self._car_on(route, prev, odom, now_ns)
+        return choose_start(prev.profile, s_car, lookahead, v_car=v_car,
+                            speed_tolerance=float(self._cfg["speed_tolerance"]),
+                            same_route=prev.route is route)
 
     def _start_state(self, route: Route, prev: _Plan | None,
                      odom: tuple[int, float, float, float] | None,
@@ -237,7 +366,11 @@ class PlannerNode(Node):
             status.level = DiagnosticStatus.OK
             status.message = "planned"
         kv = {"plans": stats["plans"], "failures": stats["failures"],
-              "last_error": stats["last_error"], "solver_status": stats["status"]}
+              "last_error": stats["last_error"], "solver_status": stats["status"],
+              "last_start": stats["start"], "stitched": stats["stitched"],
+              "seam_passed": stats["seam_passed"],
+              "replan_latency_s": f"{stats['replan_latency_s']:.3f}",
+              "lookahead_s": f"{stats['lookahead_s']:.3f}"}
         if plan is not None:
             p = plan.profile
             kv.update(solve_time_s=f"{p.solve_time_s:.4f}", travel_time_s=f"{p.travel_time_s:.2f}",

@@ -255,6 +255,15 @@ class VelocityPlanner:
             self._cache.get(int(n))
         return time.perf_counter() - t0
 
+    def unbuilt_sizes(self, near: int | None = None) -> list[int]:
+        """The configured NLP sizes not built yet; with ``near``, nearest to it first (a
+        replan needs about as many nodes as the plan before it, more in a transition)."""
+        built = set(self._cache.sizes())
+        todo = [n for n in self.config.sizes if n not in built]
+        if near is not None:
+            todo.sort(key=lambda n: (abs(n - near), n))
+        return todo
+
     def plan(self, route: Route, opm: OPM, v0: float = 0.0, a0: float = 0.0, s0: float = 0.0,
              end: str = "stop", length: float | None = None,
              fallback_opm: OPM | None = None) -> Profile:
@@ -288,19 +297,67 @@ class VelocityPlanner:
                         raise PlanningError(f"fallback OPM does not validate: {exc}",
                                             "opm") from exc
                     attempts.append((fallback_opm, True))
+            prob = None
+            skipped = ""
+            if len(attempts) == 3:
+                # the fallback is there: decide up front whether the new OPM can be met from
+                # this state at all (a braking test, no solver); if not, go straight to the
+                # fallback instead of letting two solves fail first (each as long as a plan)
+                prob = self._setup(route, opm, v0, a0, s0, end, length)
+                over = self._overshoot(prob, float(v0), float(a0))
+                if over is not None:
+                    attempts = attempts[2:]
+                    prob = None
+                    skipped = (f"infeasible_from_state predicted: braking at once within "
+                               f"the new OPM still exceeds the speed bound at "
+                               f"s={over:.1f} m")
+            tried = []
             for i, (fb, ease) in enumerate(attempts):
+                tried.append("fallback" if fb is not None else "ease" if ease else "plain")
                 try:
-                    prof = self._plan(route, opm, v0, a0, s0, end, length, fb, ease)
+                    prof = self._plan(route, opm, v0, a0, s0, end, length, fb, ease,
+                                      prob=prob if i == 0 else None)
                     break
                 except PlanningError as exc:
                     if exc.reason != "solver" or i == len(attempts) - 1:
                         raise
             prof.solve_time_s = time.perf_counter() - t_start
+            prof.info["attempts"] = tried
+            if skipped:
+                prof.info["skipped"] = skipped
             return prof
 
-    def _plan(self, route, opm, v0, a0, s0, end, length, fallback, ease=False) -> Profile:
+    def _overshoot(self, prob: _Problem, v0: float, a0: float) -> float | None:
+        """A necessary condition of feasibility, without the solver: brake from (v0, a0)
+        as early and as hard as prob's bounds allow (the acceleration falls at the jerk
+        limit to a_x_min; the lateral jerk, which can only make braking harder, is ignored),
+        which gives the lowest speed any plan can have at each sample. The first s where
+        even that exceeds the node speed bound (more than 1 % + 0.05 m/s): the NLP is
+        infeasible from this state. None: no such s (the NLP may still fail)."""
+        s = prob.s - prob.s[0]
+        vmax, a_lo, jx = prob.vmax, prob.a_lo, prob.jx_arr
+        n = len(s)
+        dt = 0.01
+        v, a, pos, i = v0, a0, 0.0, 0
+        for _ in range(200000):
+            if v <= 0.0 or i >= n - 1:
+                return None
+            floor = min(a_lo[i], a)
+            a_new = max(a - jx[i] * dt, floor)
+            v_new = max(v + 0.5 * (a + a_new) * dt, 0.0)
+            pos += 0.5 * (v + v_new) * dt
+            a, v = a_new, v_new
+            while i < n - 1 and s[i + 1] <= pos:
+                i += 1
+                if v > vmax[i] * 1.01 + 0.05 and i > prob.transition_end:
+                    return float(prob.s[i])
+        return None
+
+    def _plan(self, route, opm, v0, a0, s0, end, length, fallback, ease=False,
+              prob: _Problem | None = None) -> Profile:
         built_before = set(self._cache.sizes())
-        prob = self._setup(route, opm, v0, a0, s0, end, length, fallback, ease)
+        if prob is None:
+            prob = self._setup(route, opm, v0, a0, s0, end, length, fallback, ease)
         nodes_v, nodes_a, nodes, stats = self._solve(prob, float(v0), float(a0), end)
         prof = self._output(prob, nodes, nodes_v, nodes_a, opm, end, float(v0), float(a0))
         built = set(self._cache.sizes()) - built_before
@@ -540,6 +597,11 @@ class VelocityPlanner:
         lim = prob.lim
         N = len(prob.s) - 1
         force = np.zeros(N + 1, bool)
+        if prob.transition_end > 0:
+            # one sample per node around a transition's end, where the limits change (what
+            # the refinement would do there, up front)
+            te = prob.transition_end
+            force[max(te - 2, 0):min(te + 3, N + 1)] = True
         nodes = self._grid(prob, 0, N, force)
         stats = {"nlp_time": 0.0, "build_time": 0.0, "iterations": 0, "windows": 0,
                  "status": "", "window_status": [], "refinements": 0}
@@ -620,9 +682,12 @@ class VelocityPlanner:
             ex[:2] = False
         if hi < N:
             ex[-2:] = False
-        # a declared transition is exempt
+        # a declared transition is exempt, and so are the two samples after its end: the
+        # central differences there (j_x is a difference of a difference) still see the
+        # transition's larger jerk, which no refinement can change (it only re-solved the
+        # same plan, three times, after every change of OPM with a fallback)
         if prob.transition_end > 0:
-            ex[: max(prob.transition_end - lo + 1, 0)] = False
+            ex[: max(prob.transition_end - lo + 3, 0)] = False
         bad[lo:hi + 1] = ex
         return bad
 

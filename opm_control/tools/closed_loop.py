@@ -30,11 +30,11 @@ How a drive is arranged (as test/test_can_nodes.py arranges can_bridge and mock_
   joining DDS stalled the nodes already running for 50-300 ms (the mock's model loop, the
   bridge's 50 ms feedback timeout: a disengagement), measured here. So mock_vehicle,
   controller, planner and preference start at once; the planner has no route_file and waits
-  for /planning/reference_path. On the wall clock, ``settle_s`` after they are up the bridge
-  starts (so its auto_engage meets a settled command stream; the controller holds the brake
-  meanwhile); on simulated time it starts with them, and the simulated time stands until it
-  and the controller are up (mock_vehicle lockstep_expect). Once it has engaged, the car stands for ``calibration_s`` (the estimator learns its IMU biases
-  at standstill, as control/sim.py's start_delay); then the recorder publishes the route's
+  for /planning/reference_path. ``settle_s`` after they are up the bridge starts (so its
+  auto_engage meets a settled command stream; the controller holds the brake meanwhile; on
+  simulated time the simulation stands until the controller is up: mock_vehicle
+  lockstep_expect). Once it has engaged, the car stands for ``calibration_s`` (the estimator
+  learns its IMU biases at standstill, as control/sim.py's start_delay); then the recorder publishes the route's
   points on /planning/reference_path (latched, its publisher made at the start), the planner
   plans from where the car stands, the controller drives. (A route with a speed limit below
   the planner's cap cannot go by a Path, which has none: then the planner gets route_file and
@@ -775,7 +775,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         mock_params.update(publish_clock="true", lockstep="true",
                            real_time_factor=float(real_time_factor),
                            lockstep_timeout_s=float(lockstep_timeout_s),
-                           lockstep_expect="can_bridge,controller")
+                           lockstep_expect="controller")
     ctl_params: dict = dict(clock_params, diagnostics_period=0.2)
     if imu_noise is not None or (mass_factor is not None and mass_factor != 1.0):
         def vehicle_edits(doc):
@@ -860,10 +860,6 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         rec = _Recorder(ns, domain_id)
         start("mock_vehicle", mock_params)
         start("controller", ctl_params)
-        if sim_time:
-            # simulated time stands until the bridge and the controller are up
-            # (lockstep_expect), and the controller reports on simulated time: all at once
-            start("can_bridge", bridge_params)
         start("planner", planner_params)
         if by_path:
             start("preference", pref_params)
@@ -874,12 +870,12 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             "mock_vehicle and controller to come up")
         wait(planner_says("waiting for a route" if by_path else "waiting for the OPM"),
              start_timeout_s, "the planner to come up" + (" with the OPM" if by_path else ""))
-        if not sim_time:
-            # the bridge last: its auto_engage then meets a settled command stream (a
-            # controller still starting up has gaps of 100-300 ms: the bridge's
-            # command_stale, latched)
-            pause(settle_s, "the stack to settle")
-            start("can_bridge", bridge_params)
+        # the bridge last: its auto_engage then meets a settled command stream (a controller
+        # still starting up has gaps of 100-300 ms: the bridge's command_stale, latched).
+        # (Started with the others on simulated time, it was at times never heard by the
+        # lockstep: not understood yet.)
+        pause(settle_s, "the stack to settle")
+        start("can_bridge", bridge_params)
         wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
              start_timeout_s, "the bridge to engage (auto_engage)")
         result["startup_s"] = round(time.monotonic() - t_begin, 1)
