@@ -40,6 +40,15 @@ lateral:                           # two-degree-of-freedom LQR with curvature pr
   rate_limit_speed_mps: [0.0, 5.0, 15.0, 30.0]
   rate_limit_windup_deg_s: [27.0, 18.0, 7.2, 2.7]
   rate_limit_unwind_deg_s: [27.0, 22.5, 10.8, 4.5]
+  # The feedback's command passes a first-order filter that the LQR design includes: at low
+  # speed the front axle's direct response (C_f / m per rad) far exceeds the steady yaw gain,
+  # so unfiltered pose noise became lateral jerk. Time constant feedback_filter_s, scaled
+  # down to none by 12.4 m/s (docs/controller.md). 0: no filter.
+  feedback_filter_s: 0.2           # s
+  # The feedback's weight r follows the steady yaw gain G(v) = v^2 / (L + K v^2):
+  # r(v) = r (G(v) / G(weight_speed_mps))^weight_exponent; 0: one weight for all speeds.
+  weight_exponent: 1.0             # -
+  weight_speed_mps: 13.0           # m/s, where r(v) = r
 
 longitudinal:
   kp_per_s: 0.6                    # 1/s, speed error -> acceleration
@@ -61,6 +70,20 @@ longitudinal:
   # The stop comes off the brake along a(v) = -sqrt(2 * stop_approach * j * v): softer than
   # the jerk the ramp may use, so the ramp keeps up and the car stops with ~no deceleration.
   stop_approach: 0.85              # -
+  # The last piece of a stop: the brake hands over to a throttle that holds the drive just
+  # below the rolling resistance, so the car comes to rest with almost no deceleration left.
+  stop_final_jerk_share: 0.3       # -, share of the stop jerk on the final piece
+  stop_final_s: 0.15               # s, duration of the final piece (> one 10 Hz sample)
+  stop_final_decel_s: 0.05         # s, deceleration left at rest = this x the stop jerk
+  hold_gentle_s: 0.5               # s, at rest the brake first rises at the final jerk
+  stop_speed_gain_per_s: 2.0       # 1/s, the stop law's speed is pulled to the measured one
+  stop_final_wait_s: 0.5           # s after the final piece: a car still rolling gets more
+  # Departure from rest: the plan waits until the held brake has released so far that its
+  # remaining release rate is at most depart_release x m j_x_max; meanwhile the throttle
+  # preloads depart_preload x the rolling resistance (the car cannot move on it).
+  depart_release: 1.0              # -
+  depart_preload: 0.9              # -
+  depart_timeout_s: 3.0            # s, start the plan anyway after this long
   # A stop with no speed measurement (all feedback stale) runs on the predicted speed; once
   # that is within its uncertainty (this share of the speed at the start + 0.3 m/s) of rest,
   # the deceleration is kept gentle, so the car comes to rest softly whenever it really does.

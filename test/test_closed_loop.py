@@ -70,11 +70,6 @@ def test_drive_reaches_the_end_inside_the_accel_box_on_the_path(drive):
     assert res["lateral_error_max_m"] <= MAX_LATERAL_M, (res["lateral_error_max_m"], where)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known shortfall (issue 6): the departure from rest (brake release, 3 samples at "
-    "1.5-2.2 m/s^3 without the pedal feedback, which is off: see use_pedal_feedback) and the "
-    "final standstill (rolling resistance vanishing, 2.3-4.6 m/s^3) leave the true jerk "
-    "outside the aggressive OPM in 1.6-2.4 % of the 10 Hz samples"))
 def test_true_jerk_compliance(drive):
     res = drive
     assert res["jerk_compliance_pct"] >= MIN_JERK_PCT, (

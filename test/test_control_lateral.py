@@ -132,3 +132,29 @@ def test_tight_turn_needs_the_controller_not_only_the_feed_forward():
     res = simulate(plan(pieces, preset("cautious")), preset("cautious"),
                    SimOptions(use_estimator=False, start_delay=0.0), config=c)
     assert res.metrics()["lat_err_max_cm"] > 5.0
+
+
+@pytest.mark.parametrize("v", [4.0, 6.0, 8.0])
+def test_pose_noise_reaches_the_front_tyres_filtered(v):
+    """The front axle turns a steering change into lateral force at once (C_f / m = 47 m/s^2
+    per rad, several times the steady-state gain at urban speeds), so the estimator's pose
+    noise fed straight through the feedback was lateral jerk: 5 mm of white pose noise at
+    25 Hz gave 0.32 m/s^3 RMS (1.2 max) of that direct jerk over 0.1 s. Below 12.4 m/s,
+    where the direct response exceeds the steady one, the feedback's command passes a
+    filter in its design model (and its weight follows the lateral acceleration a
+    correction makes: stiffer at low speed, gentler at high)."""
+    lat = LateralController(BicycleParams.from_vehicle(vp()), cfg().lateral, cfg().dt)
+    rng = np.random.default_rng(1)
+    w = np.zeros(lat.n_prev + 1)
+    cmds, ey = [], 0.0
+    for k in range(1500):
+        if k % 2 == 0:
+            ey = 0.005 * rng.standard_normal()
+        cmds.append(lat.step(ey, 0.0, 0.0, 0.0, 0.0, v, 0.0, w)[0])
+    c = np.array(cmds[100:])
+    d = (c[5:] - c[:-5]) / 0.1                          # steering rate over 0.1 s samples
+    p = lat.p
+    direct = p.cf / p.mass * d                          # m/s^3 of lateral jerk at once
+    assert np.sqrt(np.mean(direct ** 2)) < 0.2
+    assert np.abs(direct).max() < 0.6
+    assert np.all(lat.poles < 1.0)

@@ -5,7 +5,7 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from opm_control.control import ControllerConfig, LongitudinalController
+from opm_control.control import Controller, ControllerConfig, LongitudinalController, StateEstimate
 from opm_control.control.lateral import BicycleParams
 from opm_control.control.sim import SimOptions, simulate
 from opm_control.opm import OPM, preset
@@ -41,10 +41,9 @@ def test_speed_steps_stay_inside_the_opm_and_on_time(name):
     o = preset(name)
     assert m["accel_pct"] == 100.0
     assert res.a_x.max() <= o.a_x_max and res.a_x.min() >= o.a_x_min
-    # every 10 Hz jerk sample inside, but the one where the car comes to rest (rolling
-    # resistance vanishes in one step; docs/controller.md)
-    moving = res.v > 0.05
-    assert np.all(np.abs(res.j_x[moving]) <= o.j_x_max * 1.005)
+    # every 10 Hz jerk sample inside, the departure from the held brake and the moment of
+    # rest (where the rolling resistance vanishes in one step) included
+    assert np.all(np.abs(res.j_x) <= o.j_x_max)
     assert abs(m["travel_time_pct"]) < 2.0
     # speed tracking against the (re-timed) plan at the car's position (not in the first and
     # last metres, where the plan's 1 m samples do not resolve the jerk-limited start and
@@ -115,3 +114,35 @@ def test_box_governor_holds_against_feedback():
     res = simulate(prof, o, SimOptions(use_estimator=False, start_delay=0.0), config=cfg)
     assert res.a_x.max() <= o.a_x_max * 1.002
     assert res.a_x.min() >= o.a_x_min * 1.002
+
+
+@pytest.mark.parametrize("pedals", [True, False])
+@pytest.mark.parametrize("name", ["cautious", "aggressive"])
+def test_departure_from_the_held_brake_stays_inside_the_jerk_limit(name, pedals):
+    """The car stands on the hold brake (0.3: 2.4 m/s^2 worth of force, released through a
+    0.25 s lag) when the trajectory comes. The plan waits until the brake's release rate
+    is down to m j_x_max while the throttle preloads less than the rolling resistance, so
+    the car pulls away with the plan's own jerk, not at the jerk governor's limit, and the
+    brake's release cannot add a spike. Without pedal feedback (the car does not report
+    EMS/TCS positions) the controller's own pedal model has to know the brake is held: it
+    took it for released and pulled against it, 0.9 (cautious) and 2.0 m/s^3 (aggressive)."""
+    o = preset(name)
+    opts = {} if pedals else {"stale_from": 0.0, "stale_kinds": ("pedals",)}
+    res = simulate(straight_profile(name, 200.0), o, SimOptions(**opts),
+                   config=ControllerConfig.load())
+    first = int(np.argmax(res.v > 0.0))
+    departure = slice(max(first - 1, 0), first + 30)     # the first 3 s of motion
+    assert np.abs(res.j_x[departure]).max() <= 0.95 * o.j_x_max
+    assert res.metrics()["travel_time_pct"] < 4.0
+
+
+def test_the_controllers_pedal_model_follows_every_command():
+    """Idle, the controller holds the brake; its model of the pedal positions (used when the
+    car does not report them) knows it."""
+    cfg = ControllerConfig.load()
+    ctl = Controller(cfg, VehicleParams.load())
+    for k in range(100):                                  # 2 s, no trajectory yet
+        out = ctl.step(StateEstimate(t=k * ctl.dt, standstill=True), k * ctl.dt)
+        assert out.brake == cfg.longitudinal.hold_brake
+    thr, brk = ctl.lon.pedal_state(None, None)
+    assert thr == 0.0 and brk == pytest.approx(cfg.longitudinal.hold_brake, rel=0.01)

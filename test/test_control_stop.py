@@ -13,10 +13,11 @@ from opm_control.opm import preset
 from opm_control.planning import Route
 from opm_control.planning import routes as R
 from opm_control.planning.velocity import VelocityPlanner
-from opm_control.vehicle import LongitudinalMap, VehicleParams
+from opm_control.vehicle import ActuatorCommand, LongitudinalMap, VehicleModel, VehicleParams
 
 # at rest the rolling resistance (c_rr g = 0.118 m/s^2) vanishes in one model step: the 10 Hz
-# sample that holds the moment of rest sees that step as jerk (docs/controller.md)
+# sample that holds the moment of rest sees that step as jerk unless the throttle cancels it
+# (docs/controller.md); with no speed measurement at all the stop cannot know when that is
 ROLLING_STEP_JERK = 0.012 * 9.81 / 0.1 * 1.5
 
 
@@ -66,20 +67,24 @@ def test_stale_inputs_bring_the_car_to_rest_within_the_opm(kinds, reason):
     assert res.stop_reason == reason
     after = res.t >= t_stale
     assert res.v[after][0] > 8.0 and res.v[-1] == 0.0
-    assert res.t[-1] - t_stale < 20.0               # 10 m/s at <= 0.9 m/s^2, jerk-limited
+    # 10 m/s at <= 0.9 m/s^2, jerk-limited (blind: the predicted rest is held at the creep
+    # deceleration until a car still rolling within the prediction's uncertainty stands)
+    assert res.t[-1] - t_stale < (20.0 if kinds == ("pose",) else 21.5)
     assert res.a_x[after].min() >= o.a_x_min * 1.001
     assert np.abs(res.a_y[after]).max() < 0.1      # kept straight
     moving = after & (res.v > 0.05)
     rest_sample = after & (res.v <= 0.05)
     assert np.all(np.abs(res.j_x[moving]) <= o.j_x_max * 1.01)
     if kinds == ("pose",):
-        # the speed is known: the approach curve takes the car to rest softly
-        assert np.all(np.abs(res.j_x[rest_sample]) <= ROLLING_STEP_JERK)
+        # the speed is known: the approach curve and the hand-over to the throttle take the
+        # car to rest inside the OPM's jerk, the moment of rest included
+        assert np.all(np.abs(res.j_x[rest_sample]) <= o.j_x_max)
         assert np.abs(res.e_y[after]).max() < 0.15  # dead-reckoned pose, 100 m
     else:
-        # nothing measured: open-loop stop on the predicted speed
+        # nothing measured: open-loop stop on the predicted speed; the car comes to rest on
+        # the creep deceleration (0.15 m/s^2), not on a brake ramping onto a rolling car
         assert np.abs(res.e_y[after]).max() < 0.15
-        assert np.all(np.abs(res.j_x[rest_sample]) <= 4.0)
+        assert np.all(np.abs(res.j_x[rest_sample]) <= 2.0)
 
 
 def test_the_trajectory_end_is_a_stop_and_the_car_stays():
@@ -117,3 +122,84 @@ def test_stale_estimate_stops_and_no_trajectory_holds():
     out = ctl.step(est, 1.0)
     assert out.mode == Mode.STOPPING and out.stop_reason == "pose_stale"
     assert out.accel_request <= 0.0
+
+
+@lru_cache(maxsize=None)
+def straight(name, length=200.0):
+    g = R.integrate(R.straight(length), step=1.0)
+    return VelocityPlanner().plan(Route.from_samples(g["x"], g["y"]), preset(name))
+
+
+@lru_cache(maxsize=None)
+def stop_run(name, use_estimator=True):
+    return simulate(straight(name), preset(name),
+                    SimOptions(use_estimator=use_estimator, hold_after_stop=5.0),
+                    config=ControllerConfig.load())
+
+
+@pytest.mark.parametrize("use_estimator", [True, False])
+@pytest.mark.parametrize("name", ["cautious", "aggressive"])
+def test_a_stop_from_speed_comes_to_rest_inside_the_jerk_limit_and_stays(name, use_estimator):
+    """Rest -> speed -> rest on the model: every 10 Hz jerk sample of the stop, the one that
+    holds the moment of rest included, inside the OPM (the rolling resistance vanishes at
+    rest; the stop hands the brake over to the throttle, which holds the drive just below
+    it, so the car comes to rest with almost no deceleration left); then 5 s at rest without
+    creeping, at the end of the route and not past it."""
+    o = preset(name)
+    res = stop_run(name, use_estimator)
+    moving = np.flatnonzero(res.v > 0.0)
+    rest = moving[-1] + 1                                # first sample at rest at the end
+    stop = slice(int(np.argmin(res.a_x)), None)          # from the hardest braking on
+    assert np.abs(res.j_x[stop]).max() <= o.j_x_max
+    assert abs(res.a_x[rest - 1]) <= 0.1 * o.j_x_max     # ~no deceleration left at rest
+    # at rest it stays: 5 s, no creep, brake held
+    assert res.t[-1] - res.t[rest] >= 4.9
+    assert np.all(res.v[rest:] == 0.0)
+    assert np.ptp(res.s[rest:]) < 1e-9
+    assert res.modes[-1] == Mode.STOPPED
+    # at the end of the route, within the tolerance and not rolled past it
+    end = straight(name).s[-1]
+    assert -0.5 < res.s[-1] - end <= 0.0
+
+
+def test_stop_law_on_the_model_ends_with_the_drive_below_rolling_resistance():
+    """The stop law alone on the vehicle model (true speed and pedal positions): from 3 m/s
+    the brake hands over to the throttle; at rest the drive force is just below the rolling
+    resistance (m a_f), the 10 Hz jerk stays inside the OPM through the moment of rest, and
+    the car does not move again while the brake is applied."""
+    vpar = VehicleParams.load()
+    o = preset("cautious")
+    cfg = ControllerConfig.load()
+    ctl = Controller(cfg, vpar)
+    law = ctl.stop
+    m = VehicleModel(vpar)
+    m.reset(vx=3.0)
+    law.start(0.0, 3.0)
+    n_ctl = int(round(cfg.dt / m.dt))
+    n_smp = int(round(0.1 / m.dt))
+    cmd = ActuatorCommand(0.0, m.state.throttle, m.state.brake)   # holding 3 m/s
+    ax, x, drive_at_rest, thr_seen = [], [], None, 0.0
+    for k in range(int(20.0 / m.dt)):
+        s = m.state
+        if k % n_ctl == 0:
+            thr, brk, _, _ = law.step(s.vx, o, standstill=s.standstill, thr_act=s.throttle,
+                                      brk_act=s.brake)
+            ctl.lon.commanded(thr, brk)
+            assert thr == 0.0 or brk == 0.0               # never both pedals
+            thr_seen = max(thr_seen, thr)
+            cmd = ActuatorCommand(0.0, thr, brk)
+        if k % n_smp == 0:
+            ax.append(s.a_x)
+            x.append(s.x)
+        if s.standstill and drive_at_rest is None:
+            drive_at_rest = s.drive_force
+        m.step(cmd)
+    ax = np.array(ax)
+    jerk = np.diff(ax) / 0.1
+    assert thr_seen > 0.0                                 # the throttle took over
+    assert np.abs(jerk).max() <= o.j_x_max
+    rolling = LongitudinalMap(vpar).rolling_force()
+    assert 0.8 * rolling < drive_at_rest < rolling        # cancels it, cannot pull away
+    assert law.stopped and m.state.standstill
+    assert np.ptp(np.array(x)[-100:]) == 0.0              # 10 s at rest: not a millimetre
+    assert m.state.brake > 0.25                           # and the brake is held

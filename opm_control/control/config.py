@@ -80,7 +80,10 @@ class ControllerConfig:
             rate_windup=tuple(d2r * v for v in _list(lat, "rate_limit_windup_deg_s", None,
                                                      "lateral")),
             rate_unwind=tuple(d2r * v for v in _list(lat, "rate_limit_unwind_deg_s", None,
-                                                     "lateral")))
+                                                     "lateral")),
+            fb_filter_s=_num(lat, "feedback_filter_s", "lateral", nonneg=True),
+            r_exponent=_num(lat, "weight_exponent", "lateral"),
+            r_speed=_num(lat, "weight_speed_mps", "lateral", positive=True))
         if not (len(lateral.rate_speed) == len(lateral.rate_windup) == len(lateral.rate_unwind)):
             raise ControllerConfigError("lateral: the rate limit tables must have equal length")
         longitudinal = LongitudinalConfig(
@@ -108,7 +111,16 @@ class ControllerConfig:
             lateral_margin=_num(lon, "lateral_margin", "longitudinal", nonneg=True),
             lateral_jerk_margin=_num(lon, "lateral_jerk_margin", "longitudinal", nonneg=True),
             governor_horizon=_num(lon, "governor_horizon_s", "longitudinal", positive=True),
-            governor_points=int(_num(lon, "governor_points", "longitudinal", positive=True)))
+            governor_points=int(_num(lon, "governor_points", "longitudinal", positive=True)),
+            stop_final_jerk=_num(lon, "stop_final_jerk_share", "longitudinal", positive=True),
+            stop_final_s=_num(lon, "stop_final_s", "longitudinal", positive=True),
+            stop_final_decel_s=_num(lon, "stop_final_decel_s", "longitudinal", nonneg=True),
+            hold_gentle_s=_num(lon, "hold_gentle_s", "longitudinal", nonneg=True),
+            stop_speed_gain=_num(lon, "stop_speed_gain_per_s", "longitudinal", nonneg=True),
+            stop_final_wait_s=_num(lon, "stop_final_wait_s", "longitudinal", nonneg=True),
+            depart_release=_num(lon, "depart_release", "longitudinal", positive=True),
+            depart_preload=_num(lon, "depart_preload", "longitudinal", nonneg=True),
+            depart_timeout=_num(lon, "depart_timeout_s", "longitudinal", positive=True))
         estimator = EstimatorConfig(
             snap_psd_x=_num(est, "snap_psd_x", "estimator", positive=True),
             snap_psd_y=_num(est, "snap_psd_y", "estimator", positive=True),

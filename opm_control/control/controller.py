@@ -156,6 +156,12 @@ class Controller:
     _theta = 1.0
 
     def step(self, est: StateEstimate, t: float) -> ControlOutput:
+        out = self._step(est, t)
+        # the controller's model of the pedal positions follows every command it sends
+        self.lon.commanded(out.throttle, out.brake)
+        return out
+
+    def _step(self, est: StateEstimate, t: float) -> ControlOutput:
         self._adapt_mass(est)
         stale = self.stale_reason(est)
         speed_ok = est.speed_age <= self.cfg.speed_timeout
@@ -213,6 +219,13 @@ class Controller:
         if self._fresh_ref:
             clock.reset(ref.t_at_s(proj.s) if proj.s > ref.s0 + 0.5 else 0.0)
             self._fresh_ref = False
+            # a car at rest departs: the held brake is released before the plan starts
+            self._departing = bool(est.standstill)
+            self._depart_t = 0.0
+        if self._departing:
+            out = self._depart(est, proj)
+            if out is not None:
+                return out
         t_p = clock.update(t, proj.s, est.speed)
         if t_p >= ref.t_end - 1e-9 or proj.s >= ref.s_end - cfg.end_distance and \
                 ref.at_time(t_p)["v"] < cfg.plan_clock_v_min:
@@ -224,6 +237,28 @@ class Controller:
         dbg = {"t_plan": t_p, "clock_rate": clock.rate, "s": proj.s, **ldbg, **lo.debug}
         return ControlOutput(steer, lo.throttle, lo.brake, lo.accel_request, Mode.TRACKING,
                              False, "", dbg)
+
+    def _depart(self, est: StateEstimate, proj) -> ControlOutput | None:
+        """Departure from rest: hold the plan clock while the brake releases (the throttle
+        preloads less than the rolling resistance); None once the plan may start. Without
+        it the plan's clock runs while a held brake of 0.3 (2.4 m/s^2) still releases: the
+        car starts late and the jerk governor, or (no pedal feedback) nothing, has to absorb
+        the brake's release once the throttle pulls."""
+        thr, brk, ready = self.lon.depart(est.throttle, est.brake, self.opm)
+        self._depart_t += self.dt
+        if ready or self._depart_t > self.cfg.longitudinal.depart_timeout \
+                or not est.standstill:
+            self._departing = False
+            return None
+        t_hold = self.clock.t_p
+        self.clock.reset(t_hold)                 # restarts from here, without a jump
+        steer, ldbg = self._lateral(est, proj, t_hold, 0.0)
+        return ControlOutput(steer, thr, brk, 0.0, Mode.TRACKING, False, "",
+                             {"t_plan": t_hold, "clock_rate": 0.0, "s": proj.s,
+                              "departing": True, **ldbg})
+
+    _departing = False
+    _depart_t = 0.0
 
     def _stopping(self, est: StateEstimate, t: float, pose_ok: bool,
                   speed_ok: bool) -> ControlOutput:

@@ -155,6 +155,21 @@ class LateralConfig:
     rate_speed: tuple[float, ...] = (0.0, 5.0, 15.0, 30.0)
     rate_windup: tuple[float, ...] = tuple(math.radians(a) for a in (27.0, 18.0, 7.2, 2.7))
     rate_unwind: tuple[float, ...] = tuple(math.radians(a) for a in (27.0, 22.5, 10.8, 4.5))
+    # The feedback's command passes a first-order filter (in the feedback's design model, so
+    # the LQR accounts for it): the front axle turns a steering change into lateral force at
+    # once, C_f / m = 47 m/s^2 per rad, while the steady-state gain G(v) (below) is 8 at
+    # 5 m/s, so at low speed the estimator's high-frequency pose noise, fed straight through,
+    # became 0.1-0.5 m/s^3 of lateral jerk. Time constant fb_filter_s x clip(C_f / (m G(v))
+    # - 1, 0, 1): the full one below 8.6 m/s, none from 12.4 m/s, where the direct response
+    # no longer exceeds the steady one. 0: no filter.
+    fb_filter_s: float = 0.2
+    # The feedback's control weight follows the lateral acceleration a steering correction
+    # makes, r(v) = r (G(v) / G(r_speed))^r_exponent, G(v) = v^2 / (L + K v^2) the steady
+    # yaw gain (m/s^2 per rad): the same correction costs the passenger 6x more a_y at
+    # 13 m/s than at 5 m/s, so the loop may be stiffer at low speed than at high speed.
+    # 0: one weight for all speeds.
+    r_exponent: float = 1.0
+    r_speed: float = 13.0
 
 
 def _lqr(Ad, Bd, q, r):
@@ -181,7 +196,8 @@ class LateralController:
         self.v_grid = np.arange(vmin, vmax + 1e-9, vstep)
         nv, nx = len(self.v_grid), 5 + self.n_delay
         self.nx = nx
-        self.K = np.zeros((nv, nx))          # feedback
+        self.fb_alpha = np.zeros(nv)         # the feedback filter's pole, by speed
+        self.K = np.zeros((nv, nx + 1))      # feedback (on the state and the filter's)
         self.Kff = np.zeros((nv, nx))        # feed-forward model's state feedback
         self.Kd = np.zeros((nv, self.n_prev))
         self.Ad = np.zeros((nv, nx, nx))
@@ -216,11 +232,26 @@ class LateralController:
             Ad, Bd = Aa, Ba
             G = np.concatenate([G, np.full(nd, g[4])])
         z = np.zeros(nd)
-        K, _, _ = _lqr(Ad, Bd, np.concatenate([np.asarray(self.cfg.q, float), z]), self.cfg.r)
+        # feedback: the plant behind the feedback filter f_k+1 = a f_k + (1 - a) u_k, the
+        # filtered f_k+1 being the command of step k
+        n = Ad.shape[0]
+        p = self.p
+        tf = self.cfg.fb_filter_s * min(max(p.cf / (p.mass * self._yaw_gain(v)) - 1.0, 0.0),
+                                        1.0)
+        a = math.exp(-self.dt / tf) if tf > 0.0 else 0.0
+        self.fb_alpha[k] = a
+        Af = np.zeros((n + 1, n + 1))
+        Af[:n, :n] = Ad
+        Af[:n, n] = a * Bd
+        Af[n, n] = a
+        Bf = np.concatenate([(1.0 - a) * Bd, [1.0 - a]])
+        K, _, _ = _lqr(Af, Bf, np.concatenate([np.asarray(self.cfg.q, float), z, [0.0]]),
+                       self.cfg.r * (self._yaw_gain(v) / self._yaw_gain(self.cfg.r_speed))
+                       ** self.cfg.r_exponent)
         Kff, P, S = _lqr(Ad, Bd, np.concatenate([np.asarray(self.cfg.q_ff, float), z]),
                          self.cfg.r_ff)
         Acl = Ad - np.outer(Bd, Kff)
-        self.poles[k] = float(np.max(np.abs(np.linalg.eigvals(Ad - np.outer(Bd, K)))))
+        self.poles[k] = float(np.max(np.abs(np.linalg.eigvals(Af - np.outer(Bf, K)))))
         vec = P @ G
         kd = np.zeros(self.n_prev)
         AclT = Acl.T
@@ -230,10 +261,18 @@ class LateralController:
         self.K[k], self.Kff[k], self.Kd[k] = K, Kff, kd
         self.Ad[k], self.Bd[k], self.G[k] = Ad, Bd, G
 
+    def _yaw_gain(self, v: float) -> float:
+        """Steady-state lateral acceleration per road-wheel angle, v^2 / (L + K v^2)."""
+        p = self.p
+        L = p.wheelbase
+        k_us = p.mass / L * (p.lr / p.cf - p.lf / p.cr)
+        return v * v / (L + k_us * v * v)
+
     def reset(self) -> None:
         self._last_cmd: float | None = None
         self._past = [0.0] * self.n_delay      # commands not yet applied (dead time)
         self.x_m = np.zeros(self.nx)            # the feed-forward model's deviation state
+        self.f_fb = 0.0                         # the feedback filter's state (its command)
 
     def _sched(self, v: float):
         vg = self.v_grid
@@ -272,7 +311,10 @@ class LateralController:
         xt[:5] = (e_y, de_y, e_psi - c.e_psi, de_psi, delta - u_ss)
         if self.n_delay:
             xt[5:] = [z - u_ss for z in self._past]
-        fb = -float(K @ (xt - self.x_m))
+        u_fb = -float(K[:self.nx] @ (xt - self.x_m)) - float(K[self.nx]) * self.f_fb
+        a = float(self._mix(self.fb_alpha, i, f))
+        fb = a * self.f_fb + (1.0 - a) * u_fb
+        self.f_fb = fb
         raw = u_ss + u_ff + fb
         cmd = min(max(raw, -self.cfg.max_angle), self.cfg.max_angle)
         if self._last_cmd is not None:

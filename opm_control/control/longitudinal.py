@@ -10,8 +10,10 @@ it never asks for more than the plan does (so the request stays inside the OPM, 
 exact inverse a + tau j, which overshoots the box by tau * j_max at every corner of the plan).
 
 The controlled stop (``StopLaw``) is here as well: decelerate with at most the OPM's jerk to
-at most the OPM's deceleration, and come off the brake along a(v) = -sqrt(2 j v) so that the
-deceleration reaches zero when the speed does. No rclpy.
+at most the OPM's deceleration, and come back along an approach curve a(v) whose deceleration
+is almost gone when the speed is, the brake handing over to a throttle that cancels the
+rolling resistance (which vanishes at rest). The departure from rest (``depart``) releases
+the held brake before the plan starts. No rclpy.
 """
 from __future__ import annotations
 
@@ -48,6 +50,22 @@ class LongitudinalConfig:
     lateral_margin: float = 0.01    # relative: speed governor keeps v^2 kappa <= a_y_max (1 - m)
     governor_horizon: float = 3.0   # s of path ahead the speed governor looks at
     governor_points: int = 30
+    # The last part of a stop (StopLaw): the brake hands over to the throttle, which holds
+    # the drive force just below the rolling resistance, so the car comes to rest with
+    # almost no deceleration left (the rolling resistance vanishes at rest).
+    stop_final_jerk: float = 0.3    # share of the stop jerk on the final piece
+    stop_final_s: float = 0.15      # s, duration of the final piece (> one 10 Hz sample)
+    stop_final_decel_s: float = 0.05    # s: deceleration left at rest = this x stop jerk
+    hold_gentle_s: float = 0.5      # s: at rest, the brake first rises at the final jerk
+    stop_speed_gain: float = 2.0    # 1/s: the stop law's speed is pulled to the measured one
+    stop_final_wait_s: float = 0.5  # s after the final piece: a car still rolling then gets
+                                    # more deceleration (at the final jerk)
+    # Departure from rest: the plan waits until the held brake has released so far that its
+    # remaining release rate F_b / tau_b is at most this share of m j_x_max; meanwhile the
+    # throttle preloads this share of the rolling resistance (the car cannot move on it).
+    depart_release: float = 1.0     # -
+    depart_preload: float = 0.9     # -
+    depart_timeout: float = 3.0     # s: start the plan anyway after this long
 
 
 @dataclass
@@ -65,11 +83,52 @@ class LongitudinalController:
         self.reset()
 
     def reset(self) -> None:
+        """Forget the feedback's state (integrator, observer). The model of the pedal
+        positions is kept: it is the actuators' physical state, not the law's."""
         self.integ = 0.0
         self.dob = 0.0
         self.last_request = 0.0
-        self._model_thr = 0.0
-        self._model_brk = 0.0
+
+    # -- the controller's own model of the pedal positions --------------------------------------
+    def commanded(self, throttle: float, brake: float) -> None:
+        """Every command that goes out (any mode: tracking, stop, hold, idle), one period:
+        the first-order lags of the actuators, used when the car does not report its actual
+        pedal positions. A model that only ran while tracking took the held brake for
+        released and pulled against it at the departure."""
+        cfg, dt = self.cfg, self.dt
+        self._model_thr += (throttle - self._model_thr) * (1.0 - math.exp(-dt / cfg.tau_throttle))
+        self._model_brk += (brake - self._model_brk) * (1.0 - math.exp(-dt / cfg.tau_brake))
+
+    def pedal_state(self, thr_act: float | None, brk_act: float | None) -> tuple[float, float]:
+        """Actual pedal positions: the car's feedback, else the controller's model."""
+        return (self._model_thr if thr_act is None else thr_act,
+                self._model_brk if brk_act is None else brk_act)
+
+    def depart(self, thr_act: float | None, brk_act: float | None,
+               opm) -> tuple[float, float, bool]:
+        """Departure from rest, before the plan starts: (throttle, brake, ready). The held
+        brake is released (command 0) and the throttle preloads a drive force below the
+        rolling resistance (the car cannot move on it: drive <= rolling + brake). Ready once
+        the brake force left, F_b, releases at F_b / tau_b <= depart_release * m j_x_max:
+        from then on the brake's own release adds at most that to the car's jerk when the
+        throttle pulls away; before, it would (a held brake of 0.3 releases at ~10 m/s^3
+        worth of force rate, and the car moves as soon as drive > brake + rolling)."""
+        cfg, lmap, dt = self.cfg, self.map, self.dt
+        thr0, brk0 = self.pedal_state(thr_act, brk_act)
+        f_b = lmap.brake_force(brk0)
+        ready = f_b <= cfg.depart_release * self.mass * opm.j_x_max * cfg.tau_brake
+        # the preload is reached within a few steps (the throttle lags 0.6 s): the command
+        # that takes the lag half way there in one period (the reported position is up to a
+        # period old), never more than the pedal map allows for a_x_max (the safety layer's
+        # rule); the brake still holds the car meanwhile
+        f_max = lmap.max_drive_force(0.0)
+        f_pre = cfg.depart_preload * lmap.rolling_force()
+        f_now = thr0 * f_max
+        e = 1.0 - math.exp(-dt / cfg.tau_throttle)
+        f_cmd = f_now + 0.5 * (f_pre - f_now) / e
+        f_cap = self.mass * opm.a_x_max * (1.0 - cfg.accel_margin) + lmap.rolling_force()
+        thr = min(max(f_cmd, 0.0), f_cap) / f_max
+        return thr, 0.0, ready
 
     # -- force model --------------------------------------------------------------------------
     def _long_accel_for(self, a_t: float, v: float, kappa: float) -> float:
@@ -87,13 +146,14 @@ class LongitudinalController:
         return out
 
     def allocate(self, a_t_thr, v_t, kap_t, a_t_brk, v_b, kap_b, v, a_now, thr0, brk0,
-                 lo, hi, j_lo, j_hi):
+                 lo, hi, j_lo, j_hi, brake_left: float | None = None):
         """Pedals for tangential accelerations wanted one throttle lag (a_t_thr at speed v_t on
         curvature kap_t) and one brake lag (a_t_brk, v_b, kap_b) from now: never both pedals;
         the pedal that acts also takes up what the released one still does; a box governor
         (predicted acceleration inside [lo, hi]) and a jerk governor (rate of the actuators'
-        net force in [j_lo, j_hi] m). Returns (throttle, brake, regime, jerk_limited,
-        box_limited)."""
+        net force in [j_lo, j_hi] m). ``brake_left``: the share of the actual brake force
+        the throttle takes up (None: what is left one throttle lag later, exp(-tau_t/tau_b)).
+        Returns (throttle, brake, regime, jerk_limited, box_limited)."""
         cfg, m, lmap = self.cfg, self.mass, self.map
         tau_t, tau_b = cfg.tau_throttle, cfg.tau_brake
         if cfg.dead_time > 0.0:
@@ -108,7 +168,8 @@ class LongitudinalController:
         fb_max = lmap.brake_force(1.0)
         if f_brk >= 0.0 and f_thr > 0.0:
             regime = "throttle"
-            f_brake_left = brk0 * fb_max * math.exp(-tau_t / cfg.tau_brake)
+            share = math.exp(-tau_t / cfg.tau_brake) if brake_left is None else brake_left
+            f_brake_left = brk0 * fb_max * share
             thr = (f_thr + f_brake_left) / lmap.max_drive_force(v_t)
             brk = 0.0
         else:
@@ -165,22 +226,29 @@ class LongitudinalController:
                brk_act: float | None, jerk: float) -> tuple[float, float, str]:
         """Pedals that make the car's acceleration follow a(t) = a_now + rate t (the stop law),
         through the same allocation and governors as the tracking. Straight-line (no
-        cornering terms)."""
+        cornering terms).
+
+        The stop law's a(t) is smooth (its rate is the one that will hold), so each pedal is
+        the exact inverse of its lag, u = a + tau da/dt. Once the brake's command reaches zero
+        (its force left is then tau_b m da/dt), the throttle takes over: the drive must be
+        m a + F_rr + F_b(t) with the brake force decaying as dF_b/dt = -F_b / tau_b, so
+        u F_max = m (a + tau_t da/dt) + F_rr + F_b (1 - tau_t / tau_b), which starts at zero
+        and takes up the brake's release (the preview a(t + tau) with the brake left after
+        tau_t, right on the ramps of a plan, would start the throttle too late and too
+        hard at this hand-over, and the car would come to rest with the rolling resistance
+        still uncancelled)."""
         cfg = self.cfg
-        thr0 = self._model_thr if thr_act is None else thr_act
-        brk0 = self._model_brk if brk_act is None else brk_act
+        thr0, brk0 = self.pedal_state(thr_act, brk_act)
         lo = opm.a_x_min * (1.0 - cfg.accel_margin)
         hi = opm.a_x_max * (1.0 - cfg.accel_margin)
         ht, hb = cfg.tau_throttle + cfg.dead_time, cfg.tau_brake + cfg.dead_time
-        a_t = min(max(a_now + rate * ht, lo), hi) if rate <= 0 else min(a_now + rate * ht, 0.0)
-        a_b = min(max(a_now + rate * hb, lo), hi) if rate <= 0 else min(a_now + rate * hb, 0.0)
+        a_t = min(max(a_now + rate * ht, lo), hi)
+        a_b = min(max(a_now + rate * hb, lo), hi)
         v_t = max(v + a_now * ht, 0.0)
         v_b = max(v + a_now * hb, 0.0)
         thr, brk, regime, _, _ = self.allocate(a_t, v_t, 0.0, a_b, v_b, 0.0, v, a_now, thr0,
-                                               brk0, lo, hi, -jerk, jerk)
-        dt = self.dt
-        self._model_thr += (thr - self._model_thr) * (1.0 - math.exp(-dt / cfg.tau_throttle))
-        self._model_brk += (brk - self._model_brk) * (1.0 - math.exp(-dt / cfg.tau_brake))
+                                               brk0, lo, hi, -jerk, jerk,
+                                               brake_left=1.0 - ht / cfg.tau_brake)
         return thr, brk, regime
 
     def lateral_governor(self, ref, s: float, v: float, opm, a_plan: float) -> float:
@@ -303,8 +371,7 @@ class LongitudinalController:
         a_gov = self.lateral_governor(ref, now["s"], v, opm, pt_t["a_x"])
         a_t_thr = min(max(min(pt_t["a_x"] + fb, a_gov), lo), hi)
         a_t_brk = min(max(min(pt_b["a_x"] + fb, a_gov), lo), hi)
-        thr0 = self._model_thr if thr_act is None else thr_act
-        brk0 = self._model_brk if brk_act is None else brk_act
+        thr0, brk0 = self.pedal_state(thr_act, brk_act)
         # jerk limits less the body-frame share of the jerk that turning adds (side slip
         # changing in a clothoid, the normal jerk seen through the slip angle)
         j_lim = opm.j_x_max * (1.0 - cfg.jerk_margin)
@@ -323,9 +390,6 @@ class LongitudinalController:
             a_exp = (lmap.drive_force(thr0, v) - lmap.brake_force(brk0) - lmap.resistance(v)) / m
             k = dt / (cfg.dob_tau + dt)
             self.dob += k * (cfg.dob_gain * (a_exp - a_meas) - self.dob)
-        # the controller's own model of the pedal positions (when the car does not report them)
-        self._model_thr += (thr - self._model_thr) * (1.0 - math.exp(-dt / tau_t))
-        self._model_brk += (brk - self._model_brk) * (1.0 - math.exp(-dt / tau_b))
         a_request = min(max(now["a_x"] + fb, lo), hi)
         self.last_request = a_request
         a_act = (lmap.drive_force(thr0, v) - lmap.brake_force(brk0) - lmap.resistance(v)) / m
@@ -339,12 +403,27 @@ class LongitudinalController:
 
 
 class StopLaw:
-    """Jerk-limited stop: a(t) ramps (at most j_stop) to a_stop, and on the way back follows
-    a(v) = -sqrt(2 k j_stop v) (k = stop_approach < 1, so the ramp keeps up with it), which
-    reaches 0 when v does. The pedals come from the
-    longitudinal controller's allocation (``lon.follow``: lag preview, the released pedal's
-    residue, jerk and box governors). At rest the brake is held, applied no faster than the
-    stop jerk allows (a speed prediction that reaches 0 early does not jerk a rolling car)."""
+    """Jerk-limited stop. a(t) ramps (at most j_stop) to a_stop and comes back along an
+    approach curve a(v) that reaches a small final deceleration a_f exactly when v reaches 0:
+
+        a(v) = -sqrt(2 J (v - v_1) + a_1^2)   for v > v_1   (J = stop_approach j_stop)
+        a(v) = -sqrt(2 J_e v + a_f^2)         for v <= v_1  (J_e = stop_final_jerk j_stop)
+
+    (along a(v) = -sqrt(2 J v + c), da/dt = J: each piece is a constant-jerk ramp, and
+    J < j_stop lets the ramp keep up with it). The pedals are the exact inverse of both lags
+    (``lon.follow``), so the brake hands over to the throttle on the way (its command reaches
+    zero at a = -(F_rr/m + tau_b J)) and the throttle builds up the drive that cancels the
+    rolling resistance (c_rr g = 0.118 m/s^2), which vanishes in one step at rest: the car
+    comes to rest with only a_f = stop_final_decel_s x j_stop left, the drive m a_f below the
+    rolling resistance (so it surely stops and cannot creep; the throttle, still rising at
+    m J_e for the up to 40 ms until the wheels report rest, does not make up that margin).
+    The final piece lasts stop_final_s, longer than one 10 Hz sample, so the sample that
+    holds the moment of rest sees at most J_e + a_f / 0.1 s (0.7 j_stop).
+
+    The curve is read at the measured speed; with the speed estimated at zero and the wheels
+    not yet at rest the law holds a_f. At rest the brake is held, applied first at the final
+    piece's jerk (hold_gentle_s), then at the stop jerk: a speed estimate that reaches 0 early
+    does not jerk a rolling car."""
 
     def __init__(self, lmap, config: LongitudinalConfig, dt: float,
                  lon: "LongitudinalController | None" = None):
@@ -354,7 +433,12 @@ class StopLaw:
         self.stopped = False
         self.v_pred = 0.0
         self._hold = 0.0
+        self._hold_t = 0.0
         self._v_unc = 0.3
+        self._zero_t = 0.0
+        self._final = False
+        self._final_t = 0.0
+        self._blind_rest = False
 
     def start(self, a_now: float, v_now: float) -> None:
         self.a = a_now
@@ -363,33 +447,100 @@ class StopLaw:
         self.stopped = v_now <= 0.0
         self.v_pred = v_now
         self._hold = 0.0
+        self._hold_t = 0.0
+        self._zero_t = 0.0
+        self._final = False
+        self._final_t = 0.0
+        self._blind_rest = False
+
+    def segments(self, j: float) -> tuple[float, float, float, float]:
+        """(J_e, a_f, a_1, v_1) of the final piece for the stop jerk j (a_f, a_1 > 0 are
+        decelerations)."""
+        cfg = self.cfg
+        j_e = cfg.stop_final_jerk * j
+        a_f = cfg.stop_final_decel_s * j
+        a_1 = a_f + j_e * cfg.stop_final_s
+        v_1 = (a_1 * a_1 - a_f * a_f) / (2.0 * j_e)
+        return j_e, a_f, a_1, v_1
+
+    def curve(self, v: float, j: float) -> tuple[float, float]:
+        """Approach curve: (a(v), its jerk da/dt along it)."""
+        j_e, a_f, a_1, v_1 = self.segments(j)
+        v = max(v, 0.0)
+        if v <= v_1:
+            return -math.sqrt(2.0 * j_e * v + a_f * a_f), j_e
+        k = self.cfg.stop_approach * j
+        return -math.sqrt(2.0 * k * (v - v_1) + a_1 * a_1), k
 
     def step(self, v: float | None, opm, standstill: bool = False, a_stop: float | None = None,
              jerk: float | None = None, thr_act: float | None = None,
              brk_act: float | None = None) -> tuple[float, float, float, dict]:
         """(throttle, brake, accel_request, debug). ``v`` None: the speed is stale, the law
-        runs on its own prediction of the speed. ``standstill``: the wheels report rest."""
+        runs on its own prediction of the speed. ``standstill``: the wheels report rest.
+
+        The curve is read at the law's own speed v_hat, which integrates its a(t) and is
+        pulled towards the measured speed (stop_speed_gain): the pedals follow a(t) through
+        the exact inverse of their lags, u = a + tau da/dt, so da/dt must be smooth, and read
+        straight at the measured speed the curve (steep in v near rest) turned a few mm/s of
+        estimator error into large throttle steps. A car that does not slow as planned still
+        pulls v_hat up and the curve down: the law asks for more deceleration, not less."""
         cfg, dt = self.cfg, self.dt
         j = (jerk if jerk is not None else opm.j_x_max) * (1.0 - cfg.jerk_margin)
         a_min = (a_stop if a_stop is not None else opm.a_x_min) * (1.0 - cfg.accel_margin)
-        vv = self.v_pred if v is None else v
-        hold_rate = j * self.map._mass / self.map.brake_force(1.0)   # brake fraction per s
-        if standstill or self.stopped or vv <= 0.0:
+        if v is not None and not self.stopped:
+            self.v_pred += (v - self.v_pred) * min(cfg.stop_speed_gain * dt, 1.0)
+        vv = self.v_pred
+        j_e, a_f, a_1, v_1 = self.segments(j)
+        # at rest: the wheels say so (or, blind, the prediction; or the speed has been at
+        # zero for half a second without the wheels confirming it)
+        v_meas = vv if v is None else v
+        self._zero_t = self._zero_t + dt if v_meas <= 0.0 else 0.0
+        at_rest = standstill or self.stopped or (v is None and vv <= 0.0) or \
+            self._zero_t >= 0.5
+        if at_rest:
+            if not self.stopped:
+                # blind, "at rest" is only the prediction: the car may still roll at up to
+                # its uncertainty
+                self._blind_rest = v is None and not standstill
             self.stopped = True
             self.a = 0.0
             self.v_pred = 0.0
+            if self._blind_rest and self._hold_t < self._v_unc / cfg.blind_creep_decel:
+                # keep the creep deceleration (brake plus rolling resistance) until a car
+                # that still rolls has surely stopped, then the hold: ramping the brake
+                # onto a rolling car made it stop at 0.4 m/s^2 (4 m/s^3 in that sample)
+                f_b = max(self.map._mass * cfg.blind_creep_decel - self.map.rolling_force(),
+                          0.0)
+                self._hold = f_b / self.map.brake_force(1.0)
+                self._hold_t += dt
+                return 0.0, self._hold, 0.0, {"stop_phase": "hold", "v_stop": v_meas}
+            # brake fraction per second: the final piece's jerk first, then the stop's
+            rate_j = j_e if self._hold_t < cfg.hold_gentle_s else j
+            hold_rate = rate_j * self.map._mass / self.map.brake_force(1.0)
             base = brk_act if (brk_act is not None and self._hold == 0.0) else self._hold
             self._hold = min(max(base, 0.0) + hold_rate * dt, cfg.hold_brake)
-            return 0.0, self._hold, 0.0, {"stop_phase": "hold", "v_stop": vv}
-        # (the last centimetres: the rolling resistance, 0.12 m/s^2, vanishes in one step at
-        # rest; cancelling it would need the throttle to lead the releasing brake by its lag,
-        # i.e. both pedals at once, which the safety layer does not allow)
-        target = max(a_min, -math.sqrt(2.0 * cfg.stop_approach * j * max(vv, 0.0)))
-        if v is None and vv < self._v_unc:
-            # blind (no speed): the predicted speed is uncertain by ~v_unc; below it, only a
-            # gentle deceleration, so whenever the car really comes to rest it does so softly
-            target = max(target, -cfg.blind_creep_decel)
-        da = min(max(target - self.a, -j * dt), j * dt)
+            self._hold_t += dt
+            return 0.0, self._hold, 0.0, {"stop_phase": "hold", "v_stop": v_meas}
+        # the speed the car will have when this command acts (the actuator dead time)
+        vv_d = max(vv + self.a * cfg.dead_time, 0.0) if v is not None else vv
+        if v is not None and (self._final or (vv_d <= v_1 and self.a >= -a_1)):
+            # the final piece, in time: up at J_e to -a_f, then hold -a_f until the wheels
+            # report rest (it lasts stop_final_s, from a few mm/s: no feedback needed). A car
+            # that still rolls well after that (lighter than the map says, a slope, a speed
+            # estimate far off) gets more deceleration, again at J_e, until it stops.
+            self._final = True
+            self._final_t += dt
+            late = self._final_t - cfg.stop_final_s - cfg.stop_final_wait_s
+            target = -a_f - j_e * max(late, 0.0)
+            da = min(max(target - self.a, -j_e * dt), j_e * dt)
+        else:
+            target = max(a_min, self.curve(vv_d, j)[0])
+            if v is None and vv < self._v_unc:
+                # blind (no speed): the predicted speed is uncertain by ~v_unc; below it, only
+                # a gentle deceleration, so whenever the car really comes to rest it does so
+                # softly
+                target = max(target, -cfg.blind_creep_decel)
+            da = min(max(target - self.a, -j * dt), j * dt)
         self.a += da
         rate = da / dt
         if self.lon is not None:
@@ -404,5 +555,7 @@ class StopLaw:
         # speed prediction: the lag-compensated pedals make the car follow a(t)
         self.v_pred = max(vv + self.a * dt, 0.0)
         self._hold = 0.0
-        return thr, brk, self.a, {"stop_phase": "decel", "stop_target": target, "v_stop": vv,
-                                  "regime": regime}
+        self._hold_t = 0.0
+        return thr, brk, self.a, {"stop_phase": "final" if self._final else "decel",
+                                  "stop_target": target, "v_stop": v_meas, "v_hat": vv,
+                                  "regime": regime, "stop_rate": rate}

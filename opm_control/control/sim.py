@@ -48,6 +48,7 @@ class SimOptions:
     record_sensors: bool = False      # keep every sensor reading (SimResult.sensor_log)
     start_delay: float = 2.0          # s at rest before the trajectory is given (the estimator
                                       # calibrates its IMU biases at standstill meanwhile)
+    hold_after_stop: float = 1.0      # s recorded at rest after the final stop (creep checks)
 
 
 @dataclass
@@ -297,7 +298,7 @@ def simulate(profile_or_ref, opm: OPM, options: SimOptions | None = None,
                     and proj.s > geo.s_end - 5.0):
                 stop_at = t
                 travel_time = t - t_start
-            if stop_at is not None and t - stop_at >= 1.0:
+            if stop_at is not None and t - stop_at >= opt.hold_after_stop:
                 break
             if opt.stale_from is not None and ctl.mode == Mode.STOPPED and state.standstill \
                     and t - opt.stale_from > 1.0:
