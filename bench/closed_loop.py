@@ -42,12 +42,9 @@ sys.path.insert(0, str(ROOT))
 
 from opm_control.tools.closed_loop import (DriveError, Unavailable, Unsupported,  # noqa: E402
                                            run_drive, truncate_route, write_turn_route)
+from opm_control.tools.report import (PAPER_INSIDE_PCT, PAPER_LATERAL_M,  # noqa: E402
+                                      clean, run_record)
 
-PAPER = {"cautious": 88.3, "aggressive": 81.4}
-PAPER_LATERAL_M = 0.05
-KEYS = ("name", "route", "opm", "travel_time_s", "planned_time_s", "accel_compliance_pct",
-        "jerk_compliance_pct", "jerk_compliance_estimated_pct", "lateral_error_max_m",
-        "lateral_error_rms_m")
 EXTRA = ("outcome", "time_base", "preset", "imu_noise", "mass_factor", "extra_delay", "samples",
          "jerk_compliance_instant_pct", "accel_compliance_estimated_pct", "end_error_m",
          "max_abs_j_x", "max_abs_j_y", "sim_overruns", "sample_gaps", "jerk_violations",
@@ -107,17 +104,6 @@ def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True) -> d
     return res
 
 
-def _clean(v):
-    """NaN (no value) as null: the output stays strict JSON."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    return v
-
-
 def _f(v, fmt: str) -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
@@ -130,7 +116,7 @@ def table(results: list[dict]) -> str:
         if r.get("supported") is False:
             lines.append(f"{r['name']:32} not supported: {r['reason']}")
             continue
-        paper = PAPER.get(r.get("preset", ""), None)
+        paper = PAPER_INSIDE_PCT.get(r.get("preset", ""), None)
         t = f"{_f(r.get('travel_time_s'), '.1f')}/{_f(r.get('planned_time_s'), '.1f')}"
         lat_max, lat_rms = (100 * r[k] if r.get(k) is not None else None
                             for k in ("lateral_error_max_m", "lateral_error_rms_m"))
@@ -177,9 +163,9 @@ def main(argv: list[str] | None = None) -> int:
     except Unavailable as exc:
         print(f"closed loop: network namespaces unavailable: {exc}", file=sys.stderr)
         return 2
-    out = [{k: r.get(k) for k in KEYS} | {k: r[k] for k in EXTRA if k in r} for r in results]
+    out = [run_record(r, EXTRA) for r in results]
     if args.json:
-        print(json.dumps(_clean({"runs": out, "wall_s": round(time.monotonic() - t0, 1),
+        print(json.dumps(clean({"runs": out, "wall_s": round(time.monotonic() - t0, 1),
                                  "work_dir": str(work)}), indent=1, default=str))
     else:
         print(table(results))

@@ -1,13 +1,17 @@
-"""`make demo`: runs what the stack has today, as separate processes, and says what it did.
+"""`make demo`: the stack end to end, every node a separate process, and what it did.
 
-Today: the `preference` node starts; the passenger sets presets and a custom OPM through the
-parameter service (the same call `python -m opm_control.pref` makes); a bad request is refused
-with its reason; the node restarts and keeps the last preference. Then the `planner` plans the
-1.3 km urban block under the cautious OPM and replans when the passenger switches to aggressive.
-Controller, CAN bridge and mock vehicle join this demo as they land (see README, Status).
+1. The `preference` node starts; the passenger sets presets and a custom OPM through the
+   parameter service (the same call `python -m opm_control.pref` makes); a bad request is
+   refused with its reason; the node restarts and keeps the last preference.
+2. The whole stack (preference, planner, controller, can_bridge, mock_vehicle) drives the
+   1.3 km urban block on the mock's simulated time, in a network namespace of its own (root):
+   cautious at the start, the passenger asks for aggressive on the way. The figures are
+   printed beside the paper's; out/demo/ (OPM_DEMO_OUT) gets report.json (the schema of
+   bench/closed_loop.py --json), gg.svg (the G-G diagram) and speed.svg.
 """
 from __future__ import annotations
 
+import json
 import os
 import random
 import signal
@@ -16,6 +20,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+DRIVE_ROUTE = "urban_block.csv"
+DRIVE_OPMS = ("cautious", "aggressive")    # the preset at the start, the passenger's change
+CHANGE_AT_S = 30.0                         # s of simulated time after the plan
+DRIVE_TIMEOUT_S = 900.0                    # s of wall-clock time for the drive
 
 
 def _env() -> dict[str, str]:
@@ -43,55 +52,72 @@ def _start_preference(env: dict[str, str], state: Path) -> subprocess.Popen:
     return _start(env, "preference", f"state_file:={state}")
 
 
-def _planner_stage(env: dict[str, str]) -> int:
-    """Plan the urban block under two OPMs; print what each plan is. Returns failures."""
+def _drive_stage(env: dict[str, str], out: Path) -> int:
+    """The whole stack drives the urban block on simulated time; the passenger switches from
+    cautious to aggressive on the way. Prints the figures beside the paper's, writes
+    report.json, gg.svg and speed.svg to out. Returns failures."""
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE",
                                            "ROS_LOG_DIR", "AMENT_PREFIX_PATH")})
-    import rclpy
-    from trajectory_msgs.msg import MultiDOFJointTrajectory
+    import numpy as np
 
-    from ..ros.convert import trajectory_arrays
-    from ..ros.qos import LATCHED
-    from ..topics import TRAJECTORY
+    from ..opm import load_presets
+    from .closed_loop import DriveError, Unavailable, run_drive
+    from .report import (PAPER_INSIDE_PCT, PAPER_LATERAL_M, run_record, write_gg_svg,
+                         write_speed_svg)
 
-    failures = 0
-    rclpy.init()
-    node = rclpy.create_node("opm_demo")
-    got: list = []
-    node.create_subscription(MultiDOFJointTrajectory, TRAJECTORY, got.append, LATCHED)
-
-    def wait(count: int, timeout: float = 60.0) -> bool:
-        deadline = time.monotonic() + timeout
-        while len(got) < count and time.monotonic() < deadline:
-            rclpy.spin_once(node, timeout_sec=0.1)
-        return len(got) >= count
-
-    def summary(label: str) -> None:
-        a = trajectory_arrays(got[-1])
-        print(f"  {label}: {len(a['t'])} points, travel time {a['t'][-1]:.1f} s, "
-              f"top speed {a['v'].max() * 3.6:.1f} km/h, a_x [{a['a_x'].min():.2f}, "
-              f"{a['a_x'].max():.2f}] m/s^2, max |a_y| {abs(a['a_y']).max():.2f} m/s^2")
-
-    print("\n-- planner: the 1.3 km urban block (config/routes/urban_block.csv) --")
-    failures += _pref(env, "cautious") != 0
-    planner = _start(env, "planner")
+    first, then = DRIVE_OPMS
+    print(f"\n-- the drive: {DRIVE_ROUTE} under {first}; {CHANGE_AT_S:.0f} s in, the passenger "
+          f"asks for {then} --")
+    print("   preference, planner, controller, can_bridge and mock_vehicle, each a process, on "
+          "the mock's simulated time (lockstep); CAN over udp_multicast in a network namespace "
+          "of their own")
     try:
-        if wait(1):
-            summary("cautious plan")
-        else:
-            print("  no trajectory within 60 s")
-            failures += 1
-        failures += _pref(env, "aggressive") != 0
-        if wait(2):
-            summary("replan, aggressive, from where the car would be now")
-        else:
-            print("  no replan within 60 s")
-            failures += 1
-    finally:
-        node.destroy_node()
-        rclpy.shutdown()
-        log = _stop(planner)
-    print("  planner log:\n    " + "\n    ".join(log.strip().splitlines()[-4:]))
+        res = run_drive(DRIVE_ROUTE, first, preference_change=(CHANGE_AT_S, then),
+                        timeout_s=DRIVE_TIMEOUT_S, work_dir=out / "drive",
+                        name=f"urban-{first}-then-{then}", log=lambda m: print("  " + m))
+    except Unavailable as exc:
+        print(f"  the drive needs root and `ip netns` (an isolated network for DDS and CAN): "
+              f"{exc}")
+        return 1
+    except DriveError as exc:
+        print(f"  the stack did not come up: {exc}")
+        return 1
+    failures = 0
+    if res.get("outcome") != "rest_at_end" or not res.get("reached_end"):
+        print(f"  the drive did not end at the end of the route: {res.get('outcome')}")
+        failures += 1
+    f = (lambda v, k=1.0, fmt=".1f": "-" if v is None or v != v else format(k * v, fmt))
+    print(f"\n  planned {f(res.get('planned_time_s'))} s (cautious plan), driven "
+          f"{f(res.get('travel_time_s'))} s; stopped {f(res.get('end_error_m'), fmt='.2f')} m "
+          f"before the end")
+    print(f"  {'segment':44} {'samples':>7} {'accel %':>8} {'jerk %':>7} {'jerk est %':>10}")
+    labels = (f"{first}, until the request", f"the more lenient of both, in transition",
+              f"{then}, after the new plan took over")
+    for label, seg in zip(labels, res.get("opm_segments", [])):
+        print(f"  {label:44} {seg['samples']:>7} {f(seg['accel_compliance_pct']):>8} "
+              f"{f(seg['jerk_compliance_pct']):>7} {f(seg['jerk_compliance_estimated_pct']):>10}")
+    print(f"  {'whole drive':44} {res.get('samples', 0):>7} "
+          f"{f(res.get('accel_compliance_pct')):>8} {f(res.get('jerk_compliance_pct')):>7} "
+          f"{f(res.get('jerk_compliance_estimated_pct')):>10}")
+    print(f"  lateral error from the path: max {f(res.get('lateral_error_max_m'), 100)} cm, "
+          f"RMS {f(res.get('lateral_error_rms_m'), 100)} cm")
+    print(f"  the paper (Bae et al. 2019): {PAPER_INSIDE_PCT['cautious']} % (cautious) and "
+          f"{PAPER_INSIDE_PCT['aggressive']} % (aggressive) of the samples inside the OPM, "
+          f"lateral error under {100 * PAPER_LATERAL_M:.0f} cm; jerk not measured")
+    record = run_record(res, ("outcome", "time_base", "preset", "preference_change",
+                              "opm_segments", "end_error_m", "samples", "max_abs_j_x",
+                              "max_abs_j_y", "wall_s"))
+    (out / "report.json").write_text(json.dumps({"runs": [record]}, indent=1) + "\n")
+    samples = out / "drive" / "samples.npz"
+    if samples.is_file():
+        series = dict(np.load(samples))
+        presets = load_presets()
+        opm_a, opm_b = presets[first].opm, presets[then].opm
+        write_gg_svg(out / "gg.svg", series, [opm_a, opm_a.lenient(opm_b), opm_b], labels,
+                     title=f"G-G diagram, {DRIVE_ROUTE} (truth at 10 Hz)")
+        write_speed_svg(out / "speed.svg", series)
+    print(f"\n  written: {out / 'report.json'}, {out / 'gg.svg'}, {out / 'speed.svg'}; "
+          f"logs and samples in {out / 'drive'}")
     return failures
 
 
@@ -113,9 +139,8 @@ def _pref(env: dict[str, str], *args: str) -> int:
 def main() -> int:
     env = _env()
     state = Path(env["OPM_DEMO_DIR"]) / "preference.yaml"
-    print("opm_control demo: the passenger preference service and the velocity planner.")
-    print("Controller, CAN bridge and mock vehicle are not wired in yet; they join this demo "
-          "when they land.\n")
+    print("opm_control demo: the passenger's preference service, then the whole stack "
+          "driving the 1.3 km urban block.\n")
     print(f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, discovery on localhost only; "
           f"state file {state}")
     node = _start_preference(env, state)
@@ -131,13 +156,15 @@ def main() -> int:
         _stop(node)
         node = _start_preference(env, state)
         failures += _pref(env, "show") != 0
-        failures += _planner_stage(env)
     finally:
         log = _stop(node)
     print("\npreference node log (last run):")
     print("  " + "\n  ".join(log.strip().splitlines()[-6:]))
     print("\nPresets (config/opm_presets.yaml):")
     subprocess.run([sys.executable, "-m", "opm_control.pref", "list"], env=env)
+    out = Path(os.environ.get("OPM_DEMO_OUT", "out/demo")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    failures += _drive_stage(env, out)
     if failures:
         print(f"\ndemo FAILED: {failures} step(s) did not behave as expected", file=sys.stderr)
         return 1
