@@ -12,6 +12,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from ..config_fields import number
 from ..paths import config_path
 from .records import COMMAND_KINDS, FEEDBACK_KINDS, Kind
 
@@ -91,19 +92,8 @@ def _req(doc: Mapping[str, Any], key: str, where: str) -> Any:
     return doc[key]
 
 
-def _num(doc: Mapping[str, Any], key: str, where: str, *, positive: bool = False,
-         negative: bool = False, nonneg: bool = False) -> float:
-    value = _req(doc, key, where)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where}.{key}: must be a finite number, got {value!r}")
-    value = float(value)
-    if positive and not value > 0:
-        raise ConfigError(f"{where}.{key}: must be > 0, got {value:g}")
-    if negative and not value < 0:
-        raise ConfigError(f"{where}.{key}: must be < 0, got {value:g}")
-    if nonneg and not value >= 0:
-        raise ConfigError(f"{where}.{key}: must be >= 0, got {value:g}")
-    return value
+def _num(doc: Mapping[str, Any], key: str, where: str, **sign: bool) -> float:
+    return number(doc, key, where, ConfigError, **sign)
 
 
 def _names(value: Any, where: str) -> tuple[str, ...]:

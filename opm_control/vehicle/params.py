@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from ..config_fields import number, section
 from ..paths import config_path
 
 VEHICLE_CONFIG_FILE = "vehicle.yaml"
@@ -18,24 +19,11 @@ class VehicleConfigError(ValueError):
 
 
 def _section(doc: Mapping[str, Any], key: str) -> Mapping[str, Any]:
-    if not isinstance(doc, Mapping) or not isinstance(doc.get(key), Mapping):
-        raise VehicleConfigError(f"vehicle.yaml: missing section '{key}'")
-    return doc[key]
+    return section(doc, key, VEHICLE_CONFIG_FILE, VehicleConfigError)
 
 
-def _num(sec: Mapping[str, Any], key: str, where: str, *, positive: bool = False,
-         nonneg: bool = False) -> float:
-    if key not in sec:
-        raise VehicleConfigError(f"{where}: missing '{key}'")
-    v = sec[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise VehicleConfigError(f"{where}.{key}: must be a finite number, got {v!r}")
-    v = float(v)
-    if positive and not v > 0:
-        raise VehicleConfigError(f"{where}.{key}: must be > 0, got {v:g}")
-    if nonneg and not v >= 0:
-        raise VehicleConfigError(f"{where}.{key}: must be >= 0, got {v:g}")
-    return v
+def _num(sec: Mapping[str, Any], key: str, where: str, **sign: bool) -> float:
+    return number(sec, key, where, VehicleConfigError, **sign)
 
 
 @dataclass(frozen=True)
