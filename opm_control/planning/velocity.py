@@ -48,6 +48,12 @@ class PlannerConfig:
         where nodes are needed (grid.place_nodes).
     margin: the NLP plans against OPM * (1 - margin), so that the limits hold when measured
         independently from the output at ds.
+    jerk_margin: the jerk limits are planned at OPM * (1 - jerk_margin) (at least margin):
+        headroom for the car's and the estimator's jerk around a plan that rides its jerk
+        limits. Measured in-process on the urban block (control/sim.py): 4 % costs 0.4-0.5 %
+        of travel time and lifts the estimator's jerk compliance from 98.8 to 99.5 %
+        (cautious) and from 99.0 to 100 % (aggressive); the true one from 99.6 to 99.8 % and
+        99.75 to 100 %.
     window: most NLP segments in one solve; longer plans are solved in windows of this size
         that overlap by the stopping distance, each starting exactly at the state the previous
         one reached there (receding horizon; the time grows linearly with length).
@@ -75,6 +81,7 @@ class PlannerConfig:
     a_y_span: float = 4.0
     accuracy: float = 0.002
     margin: float = 0.002
+    jerk_margin: float = 0.04
     window: int = 400
     sizes: tuple[int, ...] = tuple(range(32, 401, 16))
     overlap_factor: float = 1.3
@@ -102,6 +109,9 @@ class PlannerConfig:
                                     "config")
         if not 0 <= self.margin < 0.1:
             raise PlanningError(f"config: margin must be in [0, 0.1), got {self.margin}", "config")
+        if not 0 <= self.jerk_margin < 0.2:
+            raise PlanningError(f"config: jerk_margin must be in [0, 0.2), got "
+                                f"{self.jerk_margin}", "config")
         if self.window < 16 or (self.sizes and max(self.sizes) > self.window):
             raise PlanningError("config: window must be >= 16 and >= every size", "config")
 
@@ -434,8 +444,9 @@ class VelocityPlanner:
             kappa[-1] = kappa[-2]
         dk = np.gradient(kappa, s)
         m = 1.0 - cfg.margin
+        mj = 1.0 - max(cfg.margin, cfg.jerk_margin)
         lim = {"a_hi": opm.a_x_max * m, "a_lo": opm.a_x_min * m, "ay": opm.a_y_max * m,
-               "jx": opm.j_x_max * m, "jy": opm.j_y_max * m}
+               "jx": opm.j_x_max * mj, "jy": opm.j_y_max * mj}
         n_s = len(s)
         limit = np.minimum(geo["speed_limit"], cfg.v_max)
         a_lo = np.full(n_s, lim["a_lo"])
