@@ -5,7 +5,7 @@ from setuptools import find_packages, setup
 
 PACKAGE = "opm_control"
 # One console script per node: `ros2 run opm_control <name>` runs opm_control.nodes.<name>:main.
-NODES = ["preference", "planner", "controller", "can_bridge", "mock_vehicle"]
+NODES = ["preference", "planner", "lane_change", "controller", "can_bridge", "mock_vehicle"]
 
 
 def tree(folder):

@@ -49,6 +49,49 @@ planner:
     prebuild_nlps: true
     diagnostics_period: 1.0
 
+lane_change:
+  ros__parameters:
+    # The route the lanes follow (x,y[,speed_limit]); relative names are under config/routes/,
+    # as the planner's route_file (run the planner with route_file "" then: it plans on what
+    # this node publishes on /planning/reference_path). Open routes only. A Path carries no
+    # speed limits: routes with limits below the planner's v_max_kmh lose them.
+    route_file: urban_block.csv
+    frame_id: map
+    # Lanes: centre-to-centre width (m), how many, and which one the route runs in
+    # (0 = rightmost; lane i lies (i - route_lane) * lane_width to the left of the route).
+    lane_width: 3.5
+    lanes: 2
+    route_lane: 0
+    # Below this speed (m/s) a lane change is refused (standing still, creeping).
+    min_speed: 3.0
+    # Share of the OPM's |a_y| and |j_y| the manoeuvre leaves free: it is designed, at the
+    # car's speed, to (1 - margin) of them (controller transients, a small change of speed).
+    margin: 0.2
+    # The manoeuvre begins max(min_lead_m, lead_time_s * v) ahead of the car: the planner's
+    # trajectory on the new path must reach the controller before the car gets there, or the
+    # reference's a_y steps up when it arrives (measured in the closed loop, sim time, load
+    # 5-6 on 2 cores: the new trajectory came 2.4 s after the request; with a lead of 2 s the
+    # car was 5 m into the manoeuvre and the true j_y peaked at 1.9 m/s^3 over 0.1 s). The
+    # node lengthens it to 1.5 x the longest time the planner took to answer one of the last
+    # 5 lane changes (at most 8 s), and counts late answers (late_plans on /diagnostics).
+    lead_time_s: 3.5
+    min_lead_m: 10.0
+    # The new path begins this far (m) behind the car, on its present lane.
+    behind_m: 10.0
+    # Bounds of the manoeuvre's length (m of route arc length).
+    min_length: 20.0
+    max_length: 300.0
+    # Room (m) kept after the manoeuvre's end and the stopping distance before the route ends.
+    stop_margin_m: 5.0
+    # Sample spacing of the published path (m).
+    spacing: 1.0
+    # An older pose (s) is stale: requests are refused.
+    pose_timeout_s: 0.5
+    # The car must be within this of its lane's centre line (m, rad) to begin a change.
+    max_offset_error: 0.75
+    max_heading_error: 0.15
+    diagnostics_period: 1.0
+
 can_bridge:
   ros__parameters:
     # python-can bus: interface and channel (socketcan vcan0 for the simulation, can0 on the

@@ -1,7 +1,9 @@
 """ros2 launch opm_control opm_control.launch.py [params_file:=...]
 
-Starts the nodes that exist so far with config/params.yaml. (ros2 launch needs a full ROS 2
-Jazzy install; in the venv, `make demo` starts the same processes.)
+Starts every node with config/params.yaml. The lane_change node is the route's source: it
+publishes the route (and, on a lane change, the new path) on /planning/reference_path, so the
+planner runs with route_file '' here. (ros2 launch needs a full ROS 2 Jazzy install; in the
+venv, `make demo` starts the same processes.)
 """
 import os
 
@@ -11,8 +13,11 @@ from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-NODES = [("preference", "opm_preference"), ("planner", "planner"), ("controller", "controller"),
-         ("can_bridge", "can_bridge"), ("mock_vehicle", "mock_vehicle")]
+NODES = [("preference", "opm_preference"), ("planner", "planner"), ("lane_change", "lane_change"),
+         ("controller", "controller"), ("can_bridge", "can_bridge"),
+         ("mock_vehicle", "mock_vehicle")]
+# parameters on top of the params file, by node
+OVERRIDES = {"planner": {"route_file": ""}}
 
 
 def generate_launch_description():
@@ -22,7 +27,7 @@ def generate_launch_description():
     return LaunchDescription([
         DeclareLaunchArgument("params_file", default_value=default_params,
                               description="parameters YAML for every node"),
-        *[Node(package="opm_control", executable=exe, name=name, parameters=[params],
-               output="screen", emulate_tty=True)
+        *[Node(package="opm_control", executable=exe, name=name,
+               parameters=[params, OVERRIDES.get(exe, {})], output="screen", emulate_tty=True)
           for exe, name in NODES],
     ])

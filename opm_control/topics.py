@@ -15,6 +15,11 @@ REFERENCE_PATH = "/planning/reference_path"     # nav_msgs/Path
 TRAJECTORY = "/planning/trajectory"             # trajectory_msgs/MultiDOFJointTrajectory, latched
 TRAJECTORY_PATH = "/planning/trajectory_path"   # nav_msgs/Path, for RViz
 
+# Lane change (docs/nodes.md#lane_change): /lane_change/change_left, /lane_change/change_right
+LANE_CHANGE_NODE = "lane_change"
+CHANGE_LEFT = "~/change_left"                   # std_srvs/Trigger, on lane_change
+CHANGE_RIGHT = "~/change_right"                 # std_srvs/Trigger, on lane_change
+
 # Control and vehicle
 CONTROL_COMMAND = "/control/command"            # sensor_msgs/JointState
 VEHICLE_TWIST = "/vehicle/twist"                # geometry_msgs/TwistStamped

@@ -313,8 +313,10 @@ class PlannerNode(Node):
                      now_ns: int) -> tuple[float, float, float]:
         """(s0, v0, a0) to plan from: the vehicle's position on the route if the odometry is
         fresh, else where the last plan says it is now; speed and acceleration from the last
-        plan at that point (so the new plan joins it without a step), the measured speed if
-        it differs from the plan by more than speed_tolerance; at rest without either."""
+        plan at that point (so the new plan joins it without a step; on a new route, such as
+        a lane change, the last plan's point where the car is on the last route), the
+        measured speed if it differs from the plan by more than speed_tolerance; at rest
+        without either."""
         fresh = odom is not None and (now_ns - odom[0]) * 1e-9 <= self._cfg["state_timeout"]
         s0 = v0 = a0 = 0.0
         if fresh:
@@ -328,11 +330,20 @@ class PlannerNode(Node):
                 if route.closed:  # the previous plan's s may run past one lap
                     while s_prev < p.s[0]:
                         s_prev += route.length
+            elif fresh:
+                # a new route (a lane change): the last plan's state where the car is on
+                # the last route, not where the plan's clock has it (the controller follows
+                # the plan by position, so the two differ by its lag)
+                s_prev = self._car_on(prev.route, prev, odom, now_ns)[0]
             else:
                 elapsed = max(0.0, (now_ns - prev.stamp_ns) * 1e-9)
                 s_prev = float(np.interp(p.t[0] + elapsed, p.t, p.s))
                 if prev.route is route:
                     s0 = s_prev % route.length if route.closed else s_prev
+                else:   # a new route: where the last plan has the car, on the new route
+                    here = p.at(min(max(s_prev, p.s[0]), p.s[-1]))
+                    s0, _ = project(route.s, route.x, route.y, here["x"], here["y"],
+                                    route.closed, route.length)
             at = p.at(min(max(s_prev, p.s[0]), p.s[-1]))
             if not fresh or abs(at["v"] - v0) <= self._cfg["speed_tolerance"]:
                 v0 = at["v"]
