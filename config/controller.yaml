@@ -21,6 +21,19 @@ controller:
   accel_gain_range: [0.7, 1.3]     # -, theta clamped to this
   accel_gain_step: 0.01            # -, the map is rebuilt when theta moved this much
   accel_gain_max_std: 0.01         # -, adapt only once theta is known this well (1 sigma)
+  # A change of OPM while driving (the passenger's): the more lenient of the old and the new
+  # OPM is in force until a trajectory received after the change has its transition (its
+  # last stretch the new OPM's governors would clip) this much plan time behind the car;
+  # then the new OPM (docs/controller.md, "Change of OPM").
+  opm_transition_margin_s: 0.5     # s
+  # The safety layer's rule 4 (config/can.yaml safety: accel_margin_mps2, standstill_speed_mps;
+  # keep them equal): the bridge reduces a pedal whose implied acceleration (nominal map, at
+  # the current speed) lies outside its OPM (the latest /opm/active) +- the margin. The
+  # controller keeps its commands inside (0.01 less), so the layer never clips them behind
+  # the back of the controller's pedal model (after a change to a tighter OPM, while the
+  # controller still follows the transition). 0: off.
+  safety_accel_margin_mps2: 0.3    # m/s^2
+  safety_standstill_speed_mps: 0.1 # m/s, below it the brake side is not checked
 
 lateral:                           # two-degree-of-freedom LQR with curvature preview (docs)
   # State weights: e_y [m], de_y [m/s], e_psi - e_psi_ss [rad], de_psi [rad/s],
@@ -58,6 +71,11 @@ longitudinal:
   # A car behind the plan catches up with at most this share of a_x_max on top of the plan:
   # being late is allowed (spatial tracking), overshooting the plan's limits is not.
   catch_up_share: 0.1              # -
+  # A car slower than the plan where it is brakes by (v / v_ref)^2 of the plan's deceleration
+  # (the spatially consistent feed-forward: it keeps v / v_ref and comes to rest where the
+  # plan does). Off: the plan's deceleration as it is, which took a late car to rest short of
+  # the stop point, where it stood braking (docs/controller.md).
+  proportional_braking: true
   tau_throttle_s: 0.6              # s, the controller's model of the powertrain lag
   tau_brake_s: 0.25                # s, of the brake lag
   dead_time_s: 0.0                 # s, extra actuator delay the feed-forward looks ahead by
@@ -84,6 +102,16 @@ longitudinal:
   depart_release: 1.0              # -
   depart_preload: 0.9              # -
   depart_timeout_s: 3.0            # s, start the plan anyway after this long
+  # The stop point (the end of a trajectory that ends at rest): the stop is closed on the
+  # remaining distance. Where even the OPM's stop (to its deceleration x (1 - accel_margin)
+  # at its jerk, then the approach curve) would end past the point, the distance-closed stop
+  # takes over from the tracking and decelerates more, up to the OPM's a_x_min minus
+  # stop_point_decel_margin_mps2 (inside the safety layer's accel_margin_mps2 0.3 of
+  # can.yaml) with a jerk of max(OPM j_x_max, stop_point_jerk_mps3); on plan it never acts.
+  stop_point: true
+  stop_point_decel_margin_mps2: 0.25   # m/s^2 beyond the OPM's deceleration, at most
+  stop_point_jerk_mps3: 2.0        # m/s^3, the emergency jerk (if above the OPM's)
+  stop_point_gain_per_s: 2.0       # 1/s, the law's integrated distance pulled to the measured
   # A stop with no speed measurement (all feedback stale) runs on the predicted speed; once
   # that is within its uncertainty (this share of the speed at the start + 0.3 m/s) of rest,
   # the deceleration is kept gentle, so the car comes to rest softly whenever it really does.
@@ -128,6 +156,19 @@ estimator:
   model_accel_noise_mps2: 0.002    # m/s^2, 0.1 % pedal resolution
   model_offset_psd: 1.0e-6         # (m/s^2)^2/s
   model_min_speed_mps: 0.05        # m/s, the map holds only while the car moves
+  # Pedal positions reported by the car (EMS/TCS, /vehicle/pedals) are used while both are
+  # younger than pedal_timeout_s; without them the map aid, and the gain theta (the mass),
+  # run on the controller's model of the positions (its commands through the actuator
+  # lags), with this noise (the command path's latency is not in that model). Off: no map
+  # aid and no mass adaptation without pedal feedback (a 20 % heavier car stopped 5.6 m past
+  # the end of the urban block).
+  pedal_timeout_s: 0.1             # s
+  modelled_pedals: true
+  modelled_pedal_noise_mps2: 0.02  # m/s^2
+  # The model may lead the car by up to this latency (the command path: node, CAN, actuator):
+  # its noise grows by this x the rate of the modelled pedal force, so ramps of the pedals,
+  # where that latency makes the model wrong, hardly count and steady pedals do.
+  modelled_pedal_latency_s: 0.05   # s
   # Lateral: a_y and the yaw rate are coupled through the rear axle (linear tyre):
   # v_y = l_r r - v_x (l_f m a_y - I_z r') / (L C_r), a_y = v_y' + v_x r.
   lateral_model: true

@@ -105,9 +105,12 @@ def test_standstill_calibrates_the_imu_biases():
     assert e.yaw_rate == pytest.approx(0.0, abs=math.radians(0.03))
 
 
-def drive_model(mass_factor=1.0, noise=None, seconds=60.0):
+def drive_model(mass_factor=1.0, noise=None, seconds=60.0, modelled_delay=None):
     """The vehicle model driven by a pedal and steering sequence, its sensors into the
-    estimator; returns the estimator and the true/estimated signals at 10 Hz."""
+    estimator; returns the estimator and the true/estimated signals at 10 Hz.
+    ``modelled_delay``: no pedal positions from the car; the estimator gets the controller's
+    model of them instead (pedals_modelled, 50 Hz), here the true positions that many
+    seconds early (the command path's latency, which that model does not know)."""
     p = vp()
     true = p
     if mass_factor != 1.0:
@@ -122,26 +125,42 @@ def drive_model(mass_factor=1.0, noise=None, seconds=60.0):
     sens = SensorSuite(true, seed=7)
     est = StateEstimator(p, est_cfg())
     rows = []
-    for k in range(int(seconds / m.dt)):
-        t = k * m.dt
+
+    def command(t):
         tt = t - 2.0
         if tt < 0:
-            cmd = ActuatorCommand(0.0, 0.0, 0.3)
-        else:
-            phase = tt % 20.0
-            thr = 0.35 if phase < 8.0 else 0.0
-            brk = 0.06 if 11.0 < phase < 17.0 else 0.0
-            cmd = ActuatorCommand(0.05 * math.sin(tt / 3.0), thr, brk)
+            return ActuatorCommand(0.0, 0.0, 0.3)
+        phase = tt % 20.0
+        thr = 0.35 if phase < 8.0 else 0.0
+        brk = 0.06 if 11.0 < phase < 17.0 else 0.0
+        return ActuatorCommand(0.05 * math.sin(tt / 3.0), thr, brk)
+
+    # the controller's model of the pedal positions: its commands through the actuator lags,
+    # without the latency of the command path (it runs that much ahead of the car)
+    model = [0.0, 0.3]
+    e_t = 1.0 - math.exp(-m.dt / p.powertrain.time_constant)
+    e_b = 1.0 - math.exp(-m.dt / p.brake.time_constant)
+    for k in range(int(seconds / m.dt)):
+        t = k * m.dt
+        cmd = command(t)
         s = m.state
+        if modelled_delay is not None:
+            ahead = command(t + modelled_delay)
+            model[0] += (ahead.throttle - model[0]) * e_t
+            model[1] += (ahead.brake - model[1]) * e_b
+            if k % 4 == 0:
+                est.pedals_modelled(t, *model)
         if k % 2 == 0:
             imu = sens.imu.measure(s)
             est.imu(t, imu.a_x, imu.a_y, imu.yaw_rate)
             est.steering(t, sens.steering.measure(s).road_wheel_angle)
-            est.pedals(t, throttle=round(s.throttle, 3))
+            if modelled_delay is None:
+                est.pedals(t, throttle=round(s.throttle, 3))
         if k % 4 == 0:
             w = sens.wheel_speed.measure(s)
             est.wheel_speeds(t, w.fl, w.fr, w.rl, w.rr)
-            est.pedals(t, brake=round(s.brake, 3))
+            if modelled_delay is None:
+                est.pedals(t, brake=round(s.brake, 3))
         if k % 10 == 0:
             g = sens.gnss.measure(s)
             est.pose(t, g.x, g.y, g.yaw, g.vx, g.vy, g.yaw_rate)
@@ -164,6 +183,41 @@ def test_model_aided_acceleration_and_mass_gain_on_the_vehicle_model():
     # and the pose: dead reckoning between 20 Hz fixes of 2 cm noise
     err_p = np.array([math.hypot(r[5].x - r[3], r[5].y - r[4]) for r in late])
     assert rms(err_p) < 0.012
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.05])
+def test_mass_gain_without_pedal_feedback_from_the_controllers_pedal_model(latency):
+    """No pedal positions from the car (the multi-process stack by default): the map aid
+    runs on the controller's model of them (its commands through the actuator lags), even
+    when that model runs 50 ms ahead of the car (the command path's latency). Without it
+    theta was never estimated (its 1-sigma stayed at 0.15, above the controller's 0.01
+    gate) and a 20 % heavier car stopped 5.6 m past the end of the urban block."""
+    est, rows = drive_model(mass_factor=1.2, seconds=50.0, modelled_delay=latency)
+    e = rows[-1][5]
+    assert e.throttle is None and e.brake is None        # nothing reported by the car
+    assert e.accel_gain == pytest.approx(1 / 1.2, abs=0.02)
+    assert e.accel_gain_std < 0.01
+    # known to 1 % (the controller's gate) and right once the car has braked as well as
+    # driven (the first braking starts at 13 s): one steady force level does not tell theta
+    # from the map's offset, and the pedal ramps, where the latency makes the model wrong,
+    # count little (modelled_pedal_latency_s)
+    e16 = next(r[5] for r in rows if r[0] >= 16.0)
+    assert e16.accel_gain_std < 0.01
+    assert e16.accel_gain == pytest.approx(1 / 1.2, abs=0.015)
+    late = [r for r in rows if r[0] > 25.0]
+    assert rms(np.array([r[5].a_x - r[1] for r in late])) < 0.02
+
+
+def test_reported_pedal_positions_win_over_the_model_and_age_out():
+    est = StateEstimator(vp(), est_cfg())
+    est.pedals_modelled(0.0, 0.2, 0.0)
+    assert est.pedal_positions(0.0) == (0.2, 0.0, False)
+    est.pedals(0.0, throttle=0.3, brake=0.0)
+    assert est.pedal_positions(0.05) == (0.3, 0.0, True)
+    assert est.estimate(0.05).throttle == 0.3
+    # older than pedal_timeout_s: the model again, and the estimate reports no positions
+    assert est.pedal_positions(0.5) == (0.2, 0.0, False)
+    assert est.estimate(0.5).throttle is None
 
 
 def test_nominal_car_keeps_gain_one_and_heavy_noise_is_tolerated():

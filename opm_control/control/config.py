@@ -36,6 +36,10 @@ class ControllerConfig:
     accel_gain_range: tuple[float, float] = (0.7, 1.3)
     accel_gain_step: float = 0.01         # rebuild the map when the gain moved this much
     accel_gain_max_std: float = 0.01      # adapt only once the estimate is this certain
+    opm_transition_margin_s: float = 0.5  # s of plan time after the new plan's transition
+                                          # before a changed OPM replaces the lenient one
+    safety_accel_margin: float = 0.3      # m/s^2: can.yaml's accel_margin_mps2 (rule 4)
+    safety_standstill_speed: float = 0.1  # m/s: can.yaml's standstill_speed_mps
     lateral: LateralConfig = field(default_factory=LateralConfig)
     longitudinal: LongitudinalConfig = field(default_factory=LongitudinalConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -108,6 +112,7 @@ class ControllerConfig:
             dob_gain=_num(lon, "disturbance_observer_gain", "longitudinal", nonneg=True),
             dob_tau=_num(lon, "disturbance_observer_tau_s", "longitudinal", positive=True),
             catchup=_num(lon, "catch_up_share", "longitudinal", nonneg=True),
+            proportional_braking=bool(lon.get("proportional_braking", True)),
             lateral_margin=_num(lon, "lateral_margin", "longitudinal", nonneg=True),
             lateral_jerk_margin=_num(lon, "lateral_jerk_margin", "longitudinal", nonneg=True),
             governor_horizon=_num(lon, "governor_horizon_s", "longitudinal", positive=True),
@@ -120,7 +125,12 @@ class ControllerConfig:
             stop_final_wait_s=_num(lon, "stop_final_wait_s", "longitudinal", nonneg=True),
             depart_release=_num(lon, "depart_release", "longitudinal", positive=True),
             depart_preload=_num(lon, "depart_preload", "longitudinal", nonneg=True),
-            depart_timeout=_num(lon, "depart_timeout_s", "longitudinal", positive=True))
+            depart_timeout=_num(lon, "depart_timeout_s", "longitudinal", positive=True),
+            stop_point=bool(lon.get("stop_point", True)),
+            stop_point_decel_margin=_num(lon, "stop_point_decel_margin_mps2", "longitudinal",
+                                         nonneg=True),
+            stop_point_jerk=_num(lon, "stop_point_jerk_mps3", "longitudinal", positive=True),
+            stop_point_gain=_num(lon, "stop_point_gain_per_s", "longitudinal", nonneg=True))
         estimator = EstimatorConfig(
             snap_psd_x=_num(est, "snap_psd_x", "estimator", positive=True),
             snap_psd_y=_num(est, "snap_psd_y", "estimator", positive=True),
@@ -142,6 +152,12 @@ class ControllerConfig:
             model_noise=_num(est, "model_accel_noise_mps2", "estimator", positive=True),
             model_offset_psd=_num(est, "model_offset_psd", "estimator", positive=True),
             model_min_speed=_num(est, "model_min_speed_mps", "estimator", nonneg=True),
+            pedal_timeout=_num(est, "pedal_timeout_s", "estimator", positive=True),
+            modelled_pedals=bool(est.get("modelled_pedals", True)),
+            modelled_pedal_noise=_num(est, "modelled_pedal_noise_mps2", "estimator",
+                                      positive=True),
+            modelled_pedal_latency=_num(est, "modelled_pedal_latency_s", "estimator",
+                                        nonneg=True),
             estimate_accel_gain=bool(est.get("estimate_accel_gain", True)),
             accel_gain_psd=_num(est, "accel_gain_psd", "estimator", nonneg=True),
             accel_gain_std0=_num(est, "accel_gain_std0", "estimator", positive=True),
@@ -163,6 +179,12 @@ class ControllerConfig:
             accel_gain_range=tuple(_list(top, "accel_gain_range", 2, "controller")),
             accel_gain_step=_num(top, "accel_gain_step", "controller", positive=True),
             accel_gain_max_std=_num(top, "accel_gain_max_std", "controller", positive=True),
+            opm_transition_margin_s=_num(top, "opm_transition_margin_s", "controller",
+                                         nonneg=True),
+            safety_accel_margin=_num(top, "safety_accel_margin_mps2", "controller",
+                                     nonneg=True),
+            safety_standstill_speed=_num(top, "safety_standstill_speed_mps", "controller",
+                                         nonneg=True),
             lateral=lateral, longitudinal=longitudinal, estimator=estimator)
         if not 0.5 <= cfg.speed_scale <= 1.0:
             raise ControllerConfigError("controller.speed_scale: must be in [0.5, 1]")

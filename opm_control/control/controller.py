@@ -80,7 +80,68 @@ class Controller:
 
     # -- inputs from the node -------------------------------------------------------------------
     def set_opm(self, opm) -> None:
-        self.opm = opm
+        """The passenger's OPM (/opm/active). Before a drive, or at rest, it applies at once.
+        While driving, the plan being followed was planned under the old OPM and the
+        planner's new one blends from the old state (its transition), so the limits are the
+        more lenient of the two (OPM.lenient) from the change until a trajectory received
+        after it has its transition behind the car (opm_transition_margin_s of plan time
+        after its last sample outside the new OPM's governors), then the new OPM. Applied at
+        once, a tighter OPM clipped the old plan's braking ahead of a turn (the car entered
+        it too fast: 86-93 % jerk compliance in the transition)."""
+        if opm is None:
+            return
+        if self.opm is None or self.ref is None or self.mode in (Mode.IDLE, Mode.STOPPED):
+            self.opm = opm
+            self._opm_target = None
+            self._opm_switch_t = None
+            return
+        target = self._opm_target if self._opm_target is not None else self.opm
+        if opm == target:
+            return
+        self._opm_target = opm
+        self._opm_switch_t = None           # until a trajectory planned after the change
+        self.opm = self.opm.lenient(opm)
+
+    _opm_target = None
+    _opm_switch_t: float | None = None
+
+    @property
+    def opm_pending(self):
+        """The OPM that replaces the lenient one in force once the new plan has taken over
+        (None: no change under way)."""
+        return self._opm_target
+
+    def transition_end(self, ref: Reference, opm) -> float:
+        """Plan time (re-timed) of the end of the last stretch of ``ref`` the governors would
+        clip under ``opm`` (acceleration beyond OPM (1 - accel_margin), jerk beyond
+        OPM jerk (1 - jerk_margin)): the planner's transition from the old OPM; 0 if none."""
+        lc = self.cfg.longitudinal
+        ka, kj = 1.0 - lc.accel_margin, 1.0 - lc.jerk_margin
+        a_x, a_y = ref.a_x, ref.a_y
+        out = ((a_x > opm.a_x_max * ka) | (a_x < opm.a_x_min * ka)
+               | (np.abs(a_y) > opm.a_y_max * ka))
+        dt = np.diff(ref.t)
+        seg = dt > 1e-3                   # (samples at rest share a time)
+        jx = np.where(seg, np.diff(a_x) / np.where(seg, dt, 1.0), 0.0)
+        jy = np.where(seg, np.diff(a_y) / np.where(seg, dt, 1.0), 0.0)
+        jout = (np.abs(jx) > opm.j_x_max * kj) | (np.abs(jy) > opm.j_y_max * kj)
+        idx = np.flatnonzero(out)
+        last = float(ref.t[idx[-1]]) if len(idx) else 0.0
+        jdx = np.flatnonzero(jout)
+        if len(jdx):
+            last = max(last, float(ref.t[jdx[-1] + 1]))
+        return last
+
+    def _opm_transition(self, t_p: float) -> None:
+        """Replace the lenient OPM by the new one once the new plan's transition is behind.
+        (Waiting besides for the car to be inside the new OPM's box was measured worse: the
+        governors that bring it there are the new OPM's, so in a turn driven a little fast
+        the lenient lateral limits stayed, and so did the excess.)"""
+        if self._opm_target is not None and self._opm_switch_t is not None and \
+                t_p >= self._opm_switch_t:
+            self.opm = self._opm_target
+            self._opm_target = None
+            self._opm_switch_t = None
 
     def make_reference(self, profile) -> Reference:
         return Reference.from_profile(profile, speed_scale=self.cfg.speed_scale)
@@ -96,16 +157,24 @@ class Controller:
         self.clock = PlanClock(ref, self.cfg.plan_clock_gain, self.cfg.plan_clock_v_min)
         self._hint = None
         self._fresh_ref = True
+        if self._opm_target is not None:
+            # a plan received after the change of OPM: the new OPM once its transition (and
+            # the margin) is behind the car
+            self._opm_switch_t = (self.transition_end(ref, self._opm_target)
+                                  + self.cfg.opm_transition_margin_s)
         if self.mode in (Mode.STOPPING, Mode.STOPPED) and self.stop_reason == "trajectory_end":
             self.mode = Mode.IDLE
+            self._stop_point_early = False
 
-    def request_stop(self, reason: str) -> None:
-        """Start a controlled stop (latched until resume() or a new trajectory after the end)."""
+    def request_stop(self, reason: str, a_now: float | None = None) -> None:
+        """Start a controlled stop (latched until resume() or a new trajectory after the end).
+        ``a_now``: the acceleration the stop law starts from (default: the estimated one)."""
         if self.mode in (Mode.STOPPING, Mode.STOPPED):
             return
         last = self._last_out
-        a_now = self._last_accel if self._last_accel is not None else (
-            last.accel_request if last is not None else 0.0)
+        if a_now is None:
+            a_now = self._last_accel if self._last_accel is not None else (
+                last.accel_request if last is not None else 0.0)
         v_now = self._last_speed
         self.stop.start(a_now, v_now)
         self.mode = Mode.STOPPED if self.stop.stopped else Mode.STOPPING
@@ -156,12 +225,49 @@ class Controller:
     _theta = 1.0
 
     def step(self, est: StateEstimate, t: float) -> ControlOutput:
+        self._pedals_now = self.lon.pedal_state(None, None)
         out = self._step(est, t)
+        self._keep_to_safety_layer(out, est)
         # the controller's model of the pedal positions follows every command it sends
         self.lon.commanded(out.throttle, out.brake)
         return out
 
+    def _keep_to_safety_layer(self, out: ControlOutput, est: StateEstimate) -> None:
+        """The safety layer's rule 4 (opm_control/can/safety.py): the acceleration the pedals
+        imply at the current speed (the nominal car's map) within [a_x_min - margin,
+        a_x_max + margin] of the OPM it has, which is the latest /opm/active: the new OPM at
+        once after a change (the controller meanwhile has the lenient one). The command is
+        kept inside (by safety_accel_margin_mps2 less 0.01), so that the layer never clips it
+        and the controller's model of the pedal positions stays what the car does: clipped
+        behind its back during a change to a tighter OPM, the brake the model assumed was
+        not applied, the estimator took the car for 40 % heavier (theta 0.70) and the
+        map then over-drove it (1.02 m/s^2 against cautious 0.9, jerk 1.8-2.1 m/s^3)."""
+        m = self.cfg.safety_accel_margin
+        opm = self._opm_target if self._opm_target is not None else self.opm
+        if m <= 0.0 or opm is None or (out.throttle <= 0.0 and out.brake <= 0.0):
+            return
+        m = max(m - 0.01, 0.0)
+        lo, hi = opm.a_x_min - m, opm.a_x_max + m
+        v = max(est.speed, 0.0)
+        implied = self.map.accel_for_pedals(out.throttle, out.brake, v)
+        if implied > hi and out.throttle > 0.0:
+            out.throttle = min(out.throttle, self.map.pedals_for_accel(hi, v)[0])
+            out.debug["safety_clip"] = 1.0
+        elif implied < lo and out.brake > 0.0 and v >= self.cfg.safety_standstill_speed:
+            out.brake = min(out.brake, self.map.pedals_for_accel(lo, v)[1])
+            out.debug["safety_clip"] = -1.0
+
+    def pedal_model(self) -> tuple[float, float]:
+        """(throttle, brake): the controller's model of the actual pedal positions at the
+        last step's time (every command it sent, through the actuator lags), for the
+        estimator's map aid when the car reports none (StateEstimator.pedals_modelled)."""
+        return self._pedals_now
+
+    _pedals_now = (0.0, 0.0)
+
     def _step(self, est: StateEstimate, t: float) -> ControlOutput:
+        if self._opm_target is not None and self.mode in (Mode.IDLE, Mode.STOPPED):
+            self.set_opm(self._opm_target)          # at rest: the new OPM at once
         self._adapt_mass(est)
         stale = self.stale_reason(est)
         speed_ok = est.speed_age <= self.cfg.speed_timeout
@@ -227,16 +333,60 @@ class Controller:
             if out is not None:
                 return out
         t_p = clock.update(t, proj.s, est.speed)
+        self._opm_transition(t_p)
         if t_p >= ref.t_end - 1e-9 or proj.s >= ref.s_end - cfg.end_distance and \
                 ref.at_time(t_p)["v"] < cfg.plan_clock_v_min:
             self.request_stop("trajectory_end")
             return None
+        d_stop = self._stop_point_distance(proj)
+        if d_stop is not None and self._stop_point_due(d_stop, est):
+            # the plan's own stop would overshoot the stop point (the car is late in its
+            # deceleration: heavier than the map, an unmodelled delay): the distance-closed
+            # stop takes over, from the acceleration the pedals give now (no step in them)
+            self.request_stop("trajectory_end", a_now=self._actuator_accel(est))
+            self._stop_point_early = True
+            return None
         steer, ldbg = self._lateral(est, proj, t_p, clock.rate)
         lo = self.lon.step(ref, t_p, clock.rate, est.speed, self.opm, est.throttle, est.brake,
-                           est.a_x)
-        dbg = {"t_plan": t_p, "clock_rate": clock.rate, "s": proj.s, **ldbg, **lo.debug}
+                           est.a_x, catchup_opm=self._opm_target)
+        dbg = {"t_plan": t_p, "clock_rate": clock.rate, "s": proj.s, **ldbg, **lo.debug,
+               "opm_lenient": float(self._opm_target is not None), "accel_gain": self._theta}
         return ControlOutput(steer, lo.throttle, lo.brake, lo.accel_request, Mode.TRACKING,
                              False, "", dbg)
+
+    def _stop_point_distance(self, proj) -> float | None:
+        """m from the car to the stop point (the end of a trajectory that ends at rest;
+        negative past it), or None (the trajectory ends moving, or no stop point law)."""
+        ref = self.ref
+        if ref is None or not self.cfg.longitudinal.stop_point or \
+                ref.v[-1] >= self.cfg.plan_clock_v_min:
+            return None
+        return ref.s_end - proj.s
+
+    def _stop_point_due(self, d: float, est: StateEstimate) -> bool:
+        """True when even the OPM's hardest stop from here (ramp at its jerk to its
+        deceleration, then the approach curve: StopLaw) would end past the stop point d
+        metres ahead. On plan it never is: the re-timed plan brakes at lambda^2 (97.5 %) of
+        the OPM's deceleration, the stop at 98.5 %."""
+        opm, cfg = self.opm, self.cfg.longitudinal
+        j = opm.j_x_max * (1.0 - cfg.jerk_margin)
+        a_min = opm.a_x_min * (1.0 - cfg.accel_margin)
+        a_now = self._actuator_accel(est)
+        self._stop_point_demand = self.stop.distance_target(d, est.speed, a_now, opm, j, a_min)
+        return self._stop_point_demand is not None
+
+    _stop_point_demand = None
+    _stop_point_early = False
+
+    def _actuator_accel(self, est: StateEstimate) -> float:
+        """Longitudinal acceleration the actual pedal positions give through the
+        controller's map (its model of them without feedback): the stop law's a(t) starts
+        there, so its pedals continue the tracking's without a step (the estimated a_x
+        differs from it by the map's error: 17 % with a 20 % heavier car unadapted)."""
+        thr0, brk0 = self.lon.pedal_state(est.throttle, est.brake)
+        lmap, v = self.lon.map, max(est.speed, 0.0)
+        return (lmap.drive_force(thr0, v) - lmap.brake_force(brk0) - lmap.resistance(v)) \
+            / self.lon.mass
 
     def _depart(self, est: StateEstimate, proj) -> ControlOutput | None:
         """Departure from rest: hold the plan clock while the brake releases (the throttle
@@ -263,22 +413,28 @@ class Controller:
     def _stopping(self, est: StateEstimate, t: float, pose_ok: bool,
                   speed_ok: bool) -> ControlOutput:
         fresh = speed_ok and est.imu_age <= self.cfg.imu_timeout   # pedal feedback too
+        imu_ok = est.imu_age <= self.cfg.imu_timeout
+        dead_reckoning = speed_ok and imu_ok     # the estimator's pose still holds for seconds
+        ref = self.ref
+        proj = None
+        if ref is not None and not self.stop.stopped and (pose_ok or dead_reckoning):
+            proj = ref.project(est.x, est.y, self._hint)
+            self._hint = proj.index
+        # the stop point (a trajectory that ends at rest): measured while the pose is (or
+        # dead reckoning; else the law integrates its own remaining distance)
+        d_stop = self._stop_point_distance(proj) if proj is not None else None
         thr, brk, a_req, sdbg = self.stop.step(est.speed if speed_ok else None,
                                                self.opm_or_default,
                                                standstill=speed_ok and est.standstill,
                                                thr_act=est.throttle if fresh else None,
-                                               brk_act=est.brake if fresh else None)
+                                               brk_act=est.brake if fresh else None,
+                                               distance=d_stop)
         if self.stop.stopped:
             self.mode = Mode.STOPPED
         steer_dbg: dict = {}
-        imu_ok = est.imu_age <= self.cfg.imu_timeout
-        dead_reckoning = speed_ok and imu_ok     # the estimator's pose still holds for seconds
-        ref = self.ref
-        if ref is not None and not self.stop.stopped and (pose_ok or dead_reckoning):
+        if proj is not None and not self.stop.stopped:
             self._open_offset = None
             # keep following the path with the (possibly dead-reckoned) pose
-            proj = ref.project(est.x, est.y, self._hint)
-            self._hint = proj.index
             self._s_open = proj.s
             n = self.lat.n_prev + 1
             kap = 0.0 if proj.beyond_end else proj.curvature
@@ -306,7 +462,7 @@ class Controller:
         else:
             steer = self.lat.hold()
         return ControlOutput(steer, thr, brk, a_req, self.mode, True, self.stop_reason,
-                             {**sdbg, **steer_dbg})
+                             {**sdbg, **steer_dbg, "stop_point_early": self._stop_point_early})
 
     _s_open: float | None = None
     _open_offset: float | None = None

@@ -85,6 +85,15 @@ class EstimatorConfig:
     accel_gain_std0: float = 0.15   # initial uncertainty of theta
     lateral_model: bool = True      # couple a_y and the yaw rate through the rear axle
     lateral_model_noise: float = 0.01   # m/s^2, of that relation (tyre model error)
+    # Without pedal positions from the car, the map aid (and with it theta, the mass) runs on
+    # the controller's model of them (its commands through the actuator lags, pedals_modelled),
+    # with this noise: the command path's latency is not in that model.
+    modelled_pedals: bool = True
+    modelled_pedal_noise: float = 0.02  # m/s^2
+    modelled_pedal_latency: float = 0.05    # s: the model may lead the car by up to this;
+                                            # its noise grows by this x the rate of the
+                                            # modelled pedal force (m/s^3)
+    pedal_timeout: float = 0.1      # s: reported positions older than this are not used
     vy_offset_psd: float = 1e-4     # (m/s)^2/s, offset of the v_y model (mass, tyres)
     accel_noise: float = 0.05       # m/s^2, IMU a_x, a_y white noise (1 sigma)
     yaw_rate_noise: float = math.radians(0.10)
@@ -212,6 +221,10 @@ class StateEstimator:
         self.delta = 0.0
         self.throttle: float | None = None
         self.brake: float | None = None
+        self._t_throttle = self._t_brake = -math.inf
+        self._modelled: tuple[float, float] | None = None
+        self._modelled_f: tuple[float, float, float] | None = None    # (t, throttle, brake)
+        self._modelled_rate = 0.0
         self.standstill = True
         self._t_pose = self._t_speed = self._t_imu = -math.inf
         self._gyro: float | None = None
@@ -221,23 +234,38 @@ class StateEstimator:
     def _vy(self, vx: float, r: float, dr: float, a_y: float) -> float:
         return self.lr * r - vx * (self.lf * self.mass * a_y - self.iz * dr) / (self.L * self.cr)
 
+    def pedal_positions(self, t: float | None = None) -> tuple[float, float, bool] | None:
+        """(throttle, brake, reported) the map aid uses at t: the car's own report while both
+        positions are fresh (pedal_timeout), else the controller's model of them
+        (pedals_modelled; reported False), else None."""
+        c = self.cfg
+        t = self._last_t if t is None else t
+        if self.throttle is not None and self.brake is not None and \
+                t - min(self._t_throttle, self._t_brake) <= c.pedal_timeout:
+            return self.throttle, self.brake, True
+        if c.modelled_pedals and self._modelled is not None:
+            return self._modelled[0], self._modelled[1], False
+        return None
+
     def _pulling_away(self) -> bool:
-        if self.throttle is None:
+        ped = self.pedal_positions()
+        if ped is None:
             return False
         lm = self.map
-        return lm.drive_force(self.throttle, 0.0) > (lm.brake_force(self.brake or 0.0)
-                                                     + lm.rolling_force())
+        return lm.drive_force(ped[0], 0.0) > (lm.brake_force(ped[1]) + lm.rolling_force())
 
     def model_terms(self) -> tuple[float, float] | None:
-        """(u_F, c) with body a_x = theta u_F + c for the actual pedal positions: u_F the
-        pedal and aerodynamic forces over the nominal mass (theta = m_nom / m scales them),
-        c = -(rolling resistance per mass) - cornering drag F_yf sin(delta) / m, with
+        """(u_F, c) with body a_x = theta u_F + c for the pedal positions (pedal_positions):
+        u_F the pedal and aerodynamic forces over the nominal mass (theta = m_nom / m scales
+        them), c = -(rolling resistance per mass) - cornering drag F_yf sin(delta) / m, with
         F_yf cos(delta) = (m a_y l_r + I_z dr/dt) / L (the lateral equations of motion)."""
-        if not self.cfg.model_aided or self.throttle is None or self.brake is None:
+        ped = self.pedal_positions()
+        if not self.cfg.model_aided or ped is None:
             return None
+        throttle, brake, _ = ped
         v = max(self.lon.x[0], 0.0)
         lm = self.map
-        u_f = (lm.drive_force(self.throttle, v) - lm.brake_force(self.brake)
+        u_f = (lm.drive_force(throttle, v) - lm.brake_force(brake)
                - lm.aero_force(v)) / self.mass
         d = self.delta
         drag = math.tan(d) * (self.ly.x[0] * self.lr + self.iz * self.ly.x[4] / self.mass) \
@@ -330,7 +358,12 @@ class StateEstimator:
             u_f, cc = terms
             gain = u_f if c.estimate_accel_gain else 0.0
             z = cc + (0.0 if c.estimate_accel_gain else u_f)
-            self.lon.update(z, [0, 1, 0, 0, 1, -gain], c.model_noise ** 2)
+            if self.pedal_positions(t)[2]:
+                r = c.model_noise ** 2
+            else:
+                r = c.modelled_pedal_noise ** 2 + (c.modelled_pedal_latency
+                                                   * self._modelled_rate) ** 2
+            self.lon.update(z, [0, 1, 0, 0, 1, -gain], r)
         if self._pose_init:
             self._predict_pose(t)       # with the gyro reading of the interval just ended
         self._gyro = yaw_rate
@@ -392,9 +425,29 @@ class StateEstimator:
     def pedals(self, t: float, throttle: float | None = None, brake: float | None = None) -> None:
         if throttle is not None:
             self.throttle = throttle
+            self._t_throttle = t
         if brake is not None:
             self.brake = brake
+            self._t_brake = t
         self._touch(t)
+
+    def pedals_modelled(self, t: float, throttle: float, brake: float) -> None:
+        """The controller's model of the actual pedal positions at t (its commands through
+        the actuator lags: Controller.pedal_model()). Used by the map aid, and so for theta
+        (the mass), whenever the car reports no positions: without them theta was never
+        learnt and a heavier car stayed 20 % short of every planned acceleration."""
+        self._modelled = (float(throttle), float(brake))
+        # the rate of the modelled pedal force: what an unknown latency of the command path
+        # turns into an error of the modelled acceleration
+        # (both at the current speed: the pedals' change, not the power limit's with speed)
+        lm = self.map
+        v = max(self.lon.x[0], 0.0)
+        if self._modelled_f is not None and t > self._modelled_f[0]:
+            t0, thr0, brk0 = self._modelled_f
+            df = (lm.drive_force(throttle, v) - lm.drive_force(thr0, v)
+                  - lm.brake_force(brake) + lm.brake_force(brk0)) / self.mass
+            self._modelled_rate = abs(df) / (t - t0)
+        self._modelled_f = (t, float(throttle), float(brake))
 
     def pose(self, t: float, x: float, y: float, yaw: float, vx: float | None = None,
              vy: float | None = None, yaw_rate: float | None = None) -> None:
@@ -444,10 +497,14 @@ class StateEstimator:
             py += (vx * s + vy * c) * dt
             psi += r * dt
         a_x = lon[1]
+        ped = self.pedal_positions(t)
+        reported = ped is not None and ped[2]
         return StateEstimate(
             t=t, x=px, y=py, yaw=psi, vx=vx, vy=vy, yaw_rate=r, a_x=a_x, a_y=a_y,
-            j_x=lon[2], j_y=ly[1], steering_angle=self.delta, throttle=self.throttle,
-            brake=self.brake, standstill=self.standstill, accel_gain=float(lon[5]),
+            j_x=lon[2], j_y=ly[1], steering_angle=self.delta,
+            throttle=self.throttle if reported else None,
+            brake=self.brake if reported else None, standstill=self.standstill,
+            accel_gain=float(lon[5]),
             accel_gain_std=float(math.sqrt(max(self.lon.kf.P[5, 5], 0.0))),
             pose_age=t - self._t_pose,
             speed_age=t - self._t_speed, imu_age=t - self._t_imu)

@@ -46,6 +46,7 @@ class LongitudinalConfig:
     dob_gain: float = 0.0           # 0..1: share of the measured accel disturbance compensated
     dob_tau: float = 1.0            # s, its filter
     catchup: float = 0.1            # fb <= catchup * a_x_max (m/s^2) when the car is late
+    proportional_braking: bool = True   # a late car brakes by (v / v_ref)^2 of the plan's
     lateral_jerk_margin: float = 0.04   # relative: and |normal jerk| <= j_y_max (1 - m)
     lateral_margin: float = 0.01    # relative: speed governor keeps v^2 kappa <= a_y_max (1 - m)
     governor_horizon: float = 3.0   # s of path ahead the speed governor looks at
@@ -66,6 +67,14 @@ class LongitudinalConfig:
     depart_release: float = 1.0     # -
     depart_preload: float = 0.9     # -
     depart_timeout: float = 3.0     # s: start the plan anyway after this long
+    # The stop point (the end of a trajectory that ends at rest): the stop is closed on the
+    # remaining distance. Within the OPM's deceleration and jerk while that suffices; beyond
+    # it (a heavier car, an unmodelled delay) up to a_x_min - stop_point_decel_margin and a
+    # jerk of max(j_x_max, stop_point_jerk) rather than overshoot.
+    stop_point: bool = True
+    stop_point_decel_margin: float = 0.25   # m/s^2 beyond the OPM's deceleration, at most
+    stop_point_jerk: float = 2.0    # m/s^3, the emergency jerk (when above the OPM's)
+    stop_point_gain: float = 2.0    # 1/s: the law's remaining distance is pulled to the measured
 
 
 @dataclass
@@ -223,7 +232,8 @@ class LongitudinalController:
         return thr, brk, regime, sat, box_lim
 
     def follow(self, a_now: float, rate: float, v: float, opm, thr_act: float | None,
-               brk_act: float | None, jerk: float) -> tuple[float, float, str]:
+               brk_act: float | None, jerk: float,
+               a_lo: float | None = None) -> tuple[float, float, str]:
         """Pedals that make the car's acceleration follow a(t) = a_now + rate t (the stop law),
         through the same allocation and governors as the tracking. Straight-line (no
         cornering terms).
@@ -236,10 +246,11 @@ class LongitudinalController:
         and takes up the brake's release (the preview a(t + tau) with the brake left after
         tau_t, right on the ramps of a plan, would start the throttle too late and too
         hard at this hand-over, and the car would come to rest with the rolling resistance
-        still uncancelled)."""
+        still uncancelled). ``a_lo``: the lowest acceleration allowed (default the OPM's
+        deceleration; the stop point's emergency deceleration when that would overshoot)."""
         cfg = self.cfg
         thr0, brk0 = self.pedal_state(thr_act, brk_act)
-        lo = opm.a_x_min * (1.0 - cfg.accel_margin)
+        lo = opm.a_x_min * (1.0 - cfg.accel_margin) if a_lo is None else a_lo
         hi = opm.a_x_max * (1.0 - cfg.accel_margin)
         ht, hb = cfg.tau_throttle + cfg.dead_time, cfg.tau_brake + cfg.dead_time
         a_t = min(max(a_now + rate * ht, lo), hi)
@@ -347,7 +358,8 @@ class LongitudinalController:
 
     # -- tracking -------------------------------------------------------------------------------
     def step(self, ref, t_plan: float, rate: float, v: float, opm, thr_act: float | None,
-             brk_act: float | None, a_meas: float | None = None) -> LongOutput:
+             brk_act: float | None, a_meas: float | None = None,
+             catchup_opm=None) -> LongOutput:
         """One step. ``ref``: the Reference; ``t_plan``: the plan time the car is at; ``rate``:
         plan seconds per second; ``v``: estimated speed; ``thr_act``/``brk_act``: actual pedal
         positions from the CAN feedback (None: the controller's own model of them)."""
@@ -356,7 +368,10 @@ class LongitudinalController:
         e_v = now["v"] - v
         # catching up with the plan (car slower than planned) is limited to a small share of
         # the OPM's acceleration: being late is allowed, overshooting the plan's limits is not
-        fb_hi = min(cfg.fb_limit, cfg.catchup * opm.a_x_max)
+        # (while a change of OPM takes effect the limits are the more lenient OPM's, for the
+        # plan's transition; the catch-up is the new OPM's: ``catchup_opm``)
+        fb_hi = min(cfg.fb_limit, cfg.catchup * min(
+            opm.a_x_max, catchup_opm.a_x_max if catchup_opm is not None else math.inf))
         fb = min(max(cfg.kp * e_v + self.integ + self.dob, -cfg.fb_limit), fb_hi)
         lo = opm.a_x_min * (1.0 - cfg.accel_margin)
         hi = opm.a_x_max * (1.0 - cfg.accel_margin)
@@ -369,8 +384,18 @@ class LongitudinalController:
         # lateral speed governor: no acceleration that would carry the car into the path
         # ahead faster than a_y_max allows there
         a_gov = self.lateral_governor(ref, now["s"], v, opm, pt_t["a_x"])
-        a_t_thr = min(max(min(pt_t["a_x"] + fb, a_gov), lo), hi)
-        a_t_brk = min(max(min(pt_b["a_x"] + fb, a_gov), lo), hi)
+        # a car slower than the plan where it is brakes in proportion: the plan's braking
+        # a_ref = v_ref dv_ref/ds, applied as it is to a car at v < v_ref, takes it to rest
+        # where the plan still has v_ref^2 - v^2 left, short of the stop point, where it then
+        # stood braking for good (its plan clock stalled: measured after a change of OPM);
+        # (v / v_ref)^2 a_ref keeps v / v_ref and reaches rest where the plan does
+        ff_t, ff_b = pt_t["a_x"], pt_b["a_x"]
+        if cfg.proportional_braking and now["v"] > 0.0 and v < now["v"]:
+            k2 = (max(v, 0.0) / now["v"]) ** 2
+            ff_t = ff_t * k2 if ff_t < 0.0 else ff_t
+            ff_b = ff_b * k2 if ff_b < 0.0 else ff_b
+        a_t_thr = min(max(min(ff_t + fb, a_gov), lo), hi)
+        a_t_brk = min(max(min(ff_b + fb, a_gov), lo), hi)
         thr0, brk0 = self.pedal_state(thr_act, brk_act)
         # jerk limits less the body-frame share of the jerk that turning adds (side slip
         # changing in a clothoid, the normal jerk seen through the slip angle)
@@ -380,7 +405,7 @@ class LongitudinalController:
             a_t_thr, v_t, pt_t["curvature"], a_t_brk, v_b, pt_b["curvature"], v, now["a_x"],
             thr0, brk0, lo, hi, min(-j_lim - j_extra, 0.0), max(j_lim - j_extra, 0.0))
         # anti-windup: integrate only while nothing limits the command (or to unwind)
-        gov_lim = a_gov < pt_t["a_x"] + fb or a_gov < pt_b["a_x"] + fb
+        gov_lim = a_gov < ff_t + fb or a_gov < ff_b + fb
         clipped = (sat or box_lim or gov_lim or a_t_thr in (lo, hi) or a_t_brk in (lo, hi)
                    or fb >= fb_hi or fb <= -cfg.fb_limit)
         if not clipped or (e_v * self.integ < 0.0):
@@ -400,6 +425,47 @@ class LongitudinalController:
 
     _model_thr = 0.0
     _model_brk = 0.0
+
+
+def curve_distance(v: float, k: float) -> float:
+    """Distance to rest along the approach curve a(v) = -sqrt(2 k v) (da/dt = k): from
+    a_0 = sqrt(2 k v), v(t) = v - a_0 t + k t^2 / 2 for t <= a_0 / k, so d = a_0^3 / (6 k^2)."""
+    a0 = math.sqrt(2.0 * k * max(v, 0.0))
+    return a0 ** 3 / (6.0 * k * k)
+
+
+def stop_distance(v: float, a: float, p: float, jerk: float, k: float) -> float:
+    """Distance to rest of a stop from speed v and acceleration a whose acceleration ramps at
+    ``jerk`` to -p, holds -p, and comes back along the approach curve a(v) = -sqrt(2 k v) to
+    0 at rest (what StopLaw does). A ramp that meets the curve before it reaches -p joins
+    the curve there."""
+    v = max(v, 0.0)
+    p = max(p, 1e-6)
+    v_r = p * p / (2.0 * k)              # where the curve meets -p
+    if v <= v_r or a * a >= 2.0 * k * v and a < 0.0:
+        return curve_distance(v, k)      # on the curve's part already
+    sgn = -1.0 if a > -p else 1.0
+    T = abs(a + p) / jerk
+
+    def state(tau):
+        return (v + a * tau + sgn * jerk * tau * tau / 2.0,
+                v * tau + a * tau * tau / 2.0 + sgn * jerk * tau ** 3 / 6.0,
+                a + sgn * jerk * tau)
+
+    v1, d1, _ = state(T)
+    if v1 > v_r:
+        return d1 + (v1 * v1 - v_r * v_r) / (2.0 * p) + p ** 3 / (6.0 * k * k)
+    # the ramp meets the curve first: v(tau) = a(tau)^2 / (2 k), found by bisection
+    lo, hi = 0.0, T
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        vm, _, am = state(mid)
+        if vm - am * am / (2.0 * k) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    vm, dm, _ = state(lo)
+    return dm + curve_distance(vm, k)
 
 
 class StopLaw:
@@ -439,6 +505,9 @@ class StopLaw:
         self._final = False
         self._final_t = 0.0
         self._blind_rest = False
+        self.d_hat: float | None = None
+        self.emergency = False
+        self.governed = False
 
     def start(self, a_now: float, v_now: float) -> None:
         self.a = a_now
@@ -452,6 +521,9 @@ class StopLaw:
         self._final = False
         self._final_t = 0.0
         self._blind_rest = False
+        self.d_hat = None
+        self.emergency = False
+        self.governed = False       # the stop point has asked for more than the OPM's stop
 
     def segments(self, j: float) -> tuple[float, float, float, float]:
         """(J_e, a_f, a_1, v_1) of the final piece for the stop jerk j (a_f, a_1 > 0 are
@@ -472,9 +544,63 @@ class StopLaw:
         k = self.cfg.stop_approach * j
         return -math.sqrt(2.0 * k * (v - v_1) + a_1 * a_1), k
 
+    def emergency_limits(self, opm) -> tuple[float, float]:
+        """(deceleration > 0, jerk) the stop point may use when the OPM's would overshoot."""
+        cfg = self.cfg
+        return (abs(opm.a_x_min) + cfg.stop_point_decel_margin,
+                max(opm.j_x_max, cfg.stop_point_jerk))
+
+    def distance_target(self, d: float, v: float, a: float, opm, j: float, a_min: float,
+                        exact: bool = False) -> tuple[float, bool] | None:
+        """The acceleration a stop at the stop point d metres ahead needs: (target, emergency).
+        None when the OPM's stop (ramp at j to a_min < 0, approach curve at stop_approach j)
+        fits in d (it ends short of the point) and not ``exact``; with ``exact`` (the stop
+        point has governed this stop) the deceleration that ends at the point, also when that
+        is less than the OPM's: having braked harder than the OPM's stop would have, the law
+        then aims at the point rather than stop short of it.
+
+        Within the hold: the deceleration p with stop_distance(v, a, p) = d, ramping at the
+        OPM's jerk while p is within a_min, at the emergency jerk beyond it (emergency True),
+        at most the emergency deceleration. On the approach curve's part, or too close for
+        any hold, the curve closed on the distance: a = -2 v^2 / (3 d), which is the curve
+        a = -sqrt(2 k v) exactly when the car is on it (d = curve_distance(v, k)), and along
+        which da/dt = 2 v^3 / (9 d^2) is constant."""
+        k = self.cfg.stop_approach * j
+        a_e, j_e = self.emergency_limits(opm)
+        p_opm = -a_min
+        if v <= self.segments(j)[3]:
+            return None           # the final piece (a few mm/s, millimetres): in time
+        if d <= 0.0:
+            return -a_e, True     # past the point
+        a_rel = -2.0 * v * v / (3.0 * d)
+        a_curve = -math.sqrt(2.0 * k * v)
+        if v <= p_opm * p_opm / (2.0 * k):
+            # the approach curve's part
+            if a_rel < a_curve - 1e-9:
+                return max(a_rel, -a_e), a_rel < a_min
+            return (a_rel, False) if exact else None
+        fits = stop_distance(v, a, p_opm, j, k) <= d
+        if fits and not exact:
+            return None
+        if fits:
+            lo, hi, jj, emergency = 0.0, min(-a_curve, p_opm), j, False
+        else:
+            lo, hi, jj, emergency = p_opm, min(-a_curve, a_e), j_e, True
+            if stop_distance(v, a, hi, jj, k) >= d:
+                # too close for any hold: the curve closed on the distance
+                return max(a_rel, -a_e), True
+        for _ in range(24):
+            mid = 0.5 * (lo + hi)
+            if stop_distance(v, a, mid, jj, k) > d:
+                lo = mid
+            else:
+                hi = mid
+        return -hi, emergency
+
     def step(self, v: float | None, opm, standstill: bool = False, a_stop: float | None = None,
              jerk: float | None = None, thr_act: float | None = None,
-             brk_act: float | None = None) -> tuple[float, float, float, dict]:
+             brk_act: float | None = None,
+             distance: float | None = None) -> tuple[float, float, float, dict]:
         """(throttle, brake, accel_request, debug). ``v`` None: the speed is stale, the law
         runs on its own prediction of the speed. ``standstill``: the wheels report rest.
 
@@ -483,12 +609,21 @@ class StopLaw:
         the exact inverse of their lags, u = a + tau da/dt, so da/dt must be smooth, and read
         straight at the measured speed the curve (steep in v near rest) turned a few mm/s of
         estimator error into large throttle steps. A car that does not slow as planned still
-        pulls v_hat up and the curve down: the law asks for more deceleration, not less."""
+        pulls v_hat up and the curve down: the law asks for more deceleration, not less.
+
+        ``distance``: the measured remaining distance to the stop point (the end of a
+        trajectory that ends at rest; None: no stop point, or not measured now). The law
+        integrates its own distance d_hat with v_hat, pulled towards the measured one
+        (stop_point_gain), and where the OPM's stop would overshoot d_hat it decelerates
+        more (distance_target), up to the emergency limits."""
         cfg, dt = self.cfg, self.dt
         j = (jerk if jerk is not None else opm.j_x_max) * (1.0 - cfg.jerk_margin)
         a_min = (a_stop if a_stop is not None else opm.a_x_min) * (1.0 - cfg.accel_margin)
         if v is not None and not self.stopped:
             self.v_pred += (v - self.v_pred) * min(cfg.stop_speed_gain * dt, 1.0)
+        if distance is not None and cfg.stop_point:
+            self.d_hat = distance if self.d_hat is None else self.d_hat + (
+                distance - self.d_hat) * min(cfg.stop_point_gain * dt, 1.0)
         vv = self.v_pred
         j_e, a_f, a_1, v_1 = self.segments(j)
         # at rest: the wheels say so (or, blind, the prediction; or the speed has been at
@@ -523,6 +658,8 @@ class StopLaw:
             return 0.0, self._hold, 0.0, {"stop_phase": "hold", "v_stop": v_meas}
         # the speed the car will have when this command acts (the actuator dead time)
         vv_d = max(vv + self.a * cfg.dead_time, 0.0) if v is not None else vv
+        jr = j
+        self.emergency = False
         if v is not None and (self._final or (vv_d <= v_1 and self.a >= -a_1)):
             # the final piece, in time: up at J_e to -a_f, then hold -a_f until the wheels
             # report rest (it lasts stop_final_s, from a few mm/s: no feedback needed). A car
@@ -540,12 +677,25 @@ class StopLaw:
                 # a gentle deceleration, so whenever the car really comes to rest it does so
                 # softly
                 target = max(target, -cfg.blind_creep_decel)
-            da = min(max(target - self.a, -j * dt), j * dt)
+            if self.d_hat is not None and cfg.stop_point:
+                # the stop point: decelerate more where the OPM's stop would overshoot it
+                # (the distance when this command acts: the dead time)
+                dd = self.d_hat - vv * cfg.dead_time
+                got = self.distance_target(dd, vv_d, self.a, opm, j, a_min,
+                                           exact=self.governed)
+                if got is not None and (self.governed or got[0] < target):
+                    target, self.emergency = got
+                    self.governed = True
+                    if self.emergency:
+                        jr = self.emergency_limits(opm)[1]
+            da = min(max(target - self.a, -jr * dt), jr * dt)
         self.a += da
         rate = da / dt
         if self.lon is not None:
+            a_lo = (-self.emergency_limits(opm)[0] if self.emergency else
+                    min(target, a_min) if self.governed else None)
             thr, brk, regime = self.lon.follow(self.a, rate, max(vv, 0.0), opm, thr_act,
-                                               brk_act, j)
+                                               brk_act, jr, a_lo=a_lo)
         else:
             vm = max(vv, 0.1)
             thr, brk = self.map.pedals_for_accel(self.a, vm)
@@ -554,8 +704,14 @@ class StopLaw:
             regime = "throttle" if thr > 0 else "brake"
         # speed prediction: the lag-compensated pedals make the car follow a(t)
         self.v_pred = max(vv + self.a * dt, 0.0)
+        if self.d_hat is not None:
+            self.d_hat -= vv * dt
         self._hold = 0.0
         self._hold_t = 0.0
         return thr, brk, self.a, {"stop_phase": "final" if self._final else "decel",
                                   "stop_target": target, "v_stop": v_meas, "v_hat": vv,
-                                  "regime": regime, "stop_rate": rate}
+                                  "regime": regime, "stop_rate": rate,
+                                  "stop_point_m": (self.d_hat if self.d_hat is not None
+                                                   else math.nan),
+                                  "stop_emergency": self.emergency,
+                                  "stop_point_governs": self.governed}

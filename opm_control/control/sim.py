@@ -38,6 +38,11 @@ class SimOptions:
     imu_noise: float | None = None    # m/s^2, overrides vehicle.yaml's IMU accel noise
     mass_factor: float = 1.0          # the true car's mass (and yaw inertia) / the controller's
     extra_delay: float = 0.0          # s, actuator dead time added to every command
+    pedal_delay: float = 0.0          # s the pedal positions reach the estimator late (the
+                                      # CAN feedback's path in the multi-process stack)
+    safety_margin: float | None = None  # m/s^2: the safety layer's rule 4 between controller
+                                      # and car (opm_control/can/safety.py), with the latest
+                                      # OPM the controller was given, as can_bridge has it
     sample_rate: float = 10.0         # Hz, evaluation samples
     max_time_factor: float = 1.6      # stop the run at this times the plan's travel time + 20 s
     seed: int | None = None           # sensor seed (None: vehicle.yaml's)
@@ -49,6 +54,9 @@ class SimOptions:
     start_delay: float = 2.0          # s at rest before the trajectory is given (the estimator
                                       # calibrates its IMU biases at standstill meanwhile)
     hold_after_stop: float = 1.0      # s recorded at rest after the final stop (creep checks)
+    # (t, fn): fn(controller, true state, t) is called once at t s after the trajectory was
+    # given (before that period's controller step): a change of OPM, a replan, ...
+    events: tuple = ()
 
 
 @dataclass
@@ -124,6 +132,23 @@ class SimResult:
             "max_abs_j_y": float(np.max(np.abs(self.j_y))),
             "stop_reason": self.stop_reason,
         }
+
+
+def _safety_rule4(ctl, thr: float, brk: float, v: float, margin: float) -> tuple[float, float]:
+    """The safety layer's rule 4 as can_bridge applies it: its OPM is the latest the
+    controller was given (the bridge takes /opm/active at once), the map the nominal car's."""
+    opm = getattr(ctl, "opm_pending", None) or ctl.opm
+    if opm is None:
+        return thr, brk
+    lmap = ctl.map
+    lo, hi = opm.a_x_min - margin, opm.a_x_max + margin
+    v = max(v, 0.0)
+    implied = lmap.accel_for_pedals(thr, brk, v)
+    if implied > hi + 1e-9 and thr > 0.0:
+        thr = min(thr, lmap.pedals_for_accel(hi, v)[0])
+    elif implied < lo - 1e-9 and brk > 0.0 and v >= 0.1:
+        brk = min(brk, lmap.pedals_for_accel(lo, v)[1])
+    return thr, brk
 
 
 def feed(estimator: StateEstimator, measurements) -> None:
@@ -206,6 +231,8 @@ def simulate(profile_or_ref, opm: OPM, options: SimOptions | None = None,
     est_time_acc = 0.0
     state = model.state
     stop_at = None
+    pending_events = sorted(opt.events, key=lambda e: e[0])
+    late_pedals: deque = deque()
     for k in range(n_max):
         t = k * dt_m
         state = model.state
@@ -235,6 +262,12 @@ def simulate(profile_or_ref, opm: OPM, options: SimOptions | None = None,
         if k % n_gnss == 0:
             g = sensors.gnss.measure(state)
             meas.append(("pose", t, (g.x, g.y, g.yaw, g.vx, g.vy, g.yaw_rate)))
+        if opt.pedal_delay > 0.0:
+            late_pedals.extend(m for m in meas if m[0] == "pedals")
+            meas = [m for m in meas if m[0] != "pedals"]
+            while late_pedals and late_pedals[0][1] <= t - opt.pedal_delay + 1e-9:
+                kind, t_m, vals = late_pedals.popleft()
+                meas.append((kind, t, vals))     # stamped on arrival, as the bridge does
         if not feeding:
             meas = [m for m in meas if m[0] not in opt.stale_kinds]
             feeding = True
@@ -248,6 +281,8 @@ def simulate(profile_or_ref, opm: OPM, options: SimOptions | None = None,
         # -- controller
         if k == k_start:
             ctl.set_reference(ref)
+        while k >= k_start and pending_events and t - t_start >= pending_events[0][0] - 1e-9:
+            pending_events.pop(0)[1](ctl, state, t)
         if k % n_ctl == 0:
             if opt.use_estimator:
                 t0 = time.perf_counter_ns()
@@ -263,11 +298,18 @@ def simulate(profile_or_ref, opm: OPM, options: SimOptions | None = None,
             t0 = time.perf_counter_ns()
             out = ctl.step(est, t)
             step_us.append((time.perf_counter_ns() - t0) / 1000.0)
+            if opt.use_estimator:
+                # as the node: the controller's model of the pedal positions, which the
+                # estimator uses when the car's own report is missing or stale
+                estimator.pedals_modelled(t, *ctl.pedal_model())
             modes.append(out.mode)
             if opt.record_full:
                 dbg.append({"t": t, "steer": out.steering_angle, "thr": out.throttle,
                             "brk": out.brake, "a_req": out.accel_request, **out.debug})
-            new = ActuatorCommand(out.steering_angle, out.throttle, out.brake)
+            thr, brk = out.throttle, out.brake
+            if opt.safety_margin is not None:
+                thr, brk = _safety_rule4(ctl, thr, brk, state.speed, opt.safety_margin)
+            new = ActuatorCommand(out.steering_angle, thr, brk)
             if delay_steps:
                 pending.append((k + delay_steps, new))
             else:

@@ -171,6 +171,9 @@ class ControllerNode(Node):
                 ctl.resume()
                 self._resume_until = None
         out = self._ctl.step(est, t)
+        # the controller's model of the pedal positions: the estimator's map aid (and its
+        # mass estimate) uses it whenever /vehicle/pedals is off or stale
+        self._est.pedals_modelled(t, *self._ctl.pedal_model())
         self._step_us.append((time.perf_counter() - start) * 1e6)
         self._last_out = out
         stamp = time_msg(t)
@@ -198,6 +201,8 @@ class ControllerNode(Node):
               "pedals": self._pedals, "pedals_malformed": self._bad_pedals,
               "pedal_throttle": _fmt_opt(self._est.throttle),
               "pedal_brake": _fmt_opt(self._est.brake),
+              "opm": _fmt_opm(self._ctl.opm),
+              "opm_pending": _fmt_opm(self._ctl.opm_pending),
               "step_us_p50": f"{np.percentile(steps, 50):.0f}",
               "step_us_p99": f"{np.percentile(steps, 99):.0f}"}
         if out is not None:
@@ -211,6 +216,13 @@ class ControllerNode(Node):
 
 def _fmt_opt(v: float | None) -> str:
     return "" if v is None else f"{v:.4f}"
+
+
+def _fmt_opm(opm) -> str:
+    """The five values of an OPM (in FIELDS order), or '' for none. While a change of OPM
+    takes effect, "opm" is the more lenient of the old and the new (the limits in force) and
+    "opm_pending" the new one."""
+    return "" if opm is None else ",".join(f"{v:g}" for v in opm.as_tuple())
 
 
 def main(args: list[str] | None = None) -> int:
