@@ -43,9 +43,12 @@ planner:
     # after the request (0.25-0.6 s of wall time); on a starved machine (load 9-11) the same
     # solve took up to 3.9 s. 0: plan from the car's state at the request, no stitching.
     replan_lookahead_s: 1.5
-    # After a plan, build the NLP sizes not built yet, one at a time while idle (a request
-    # comes first), nearest to the plan's size first: a replan then does not spend most of
-    # its time building one (0.1 of its 0.15 s on a quiet machine). About 2.6 s of CPU once.
+    # Build the NLP of every size (24) at start-up, before the first plan: about 3 s of CPU
+    # (3-6 s of wall time on a quiet machine, 10-15 s at a load of 7-12), so that no replan
+    # builds one or waits for one. Built after the first plan instead, between requests, a
+    # build in progress (it cannot be interrupted) and the size a replan needed cost a lane
+    # change up to 5 s at a load of 7-12 (docs/nodes.md, planner, "Answer time").
+    # false: build each size when a plan first needs it.
     prebuild_nlps: true
     diagnostics_period: 1.0
 

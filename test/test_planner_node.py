@@ -64,7 +64,9 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     planner = procs.node("planner", params={"route_file": str(route)})
     traj = Latest(client, MultiDOFJointTrajectory, topics.TRAJECTORY, LATCHED)
     diags = Latest(client, DiagnosticArray, topics.DIAGNOSTICS, 10)
-    client.wait_for(lambda: len(traj) >= 1, timeout=60, what="first trajectory")
+    # (the first plan comes after the node has built the NLPs of every size, about 3 s of CPU:
+    # up to a minute of wall time on a machine at a load of 20)
+    client.wait_for(lambda: len(traj) >= 1, timeout=150, what="first trajectory")
     first = trajectory_arrays(traj.last())
     assert first["v"][0] == pytest.approx(0.0, abs=1e-6)        # from rest
     assert first["v"][-1] == pytest.approx(0.0, abs=0.05)       # to rest
@@ -87,24 +89,65 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     msg = traj.last()
     second = trajectory_arrays(msg)
     held(second, preset("aggressive"))
-    # its stamp is the time the car is at its first point, a point of the first plan just
-    # behind the car (1 m): so it is the first plan's time of that point
-    t_from_first = (msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec - t1) * 1e-9
+
+    def stitched_reported():
+        if not len(diags):
+            return False
+        kv = {v.key: v.value for v in diags.last().status[0].values}
+        return (kv.get("stitched") == "1" and kv.get("plans") == "2"
+                and kv.get("latency_plan") == "2")
+
+    client.wait_for(stitched_reported, timeout=20, what="the stitched replan on /diagnostics")
+    kv = {v.key: v.value for v in diags.last().status[0].values}
+    assert kv["seam_passed"] == "0" and kv["last_start"] == "stitch"
+    # the lookahead is the parameter, or longer after slow plans (1.5 x the latency)
+    lookahead = defaults("planner")["replan_lookahead_s"]
+    assert lookahead > 0
+    assert lookahead <= float(kv["lookahead_s"]) <= max(lookahead, 4.0)
+    assert 0.0 < float(kv["replan_latency_s"]) < float(kv["lookahead_s"])
+    # the planner's own times of this replan (node clock; the same system clock as ours):
+    # the OPM arrived after we asked for it, the worker took it up, then published
+    assert kv["latency_plan"] == "2" and kv["latency_request"] == "new OPM"
+    t_arrived = float(kv["request_time"]) - t1 * 1e-9
+    t_start = float(kv["start_time"]) - t1 * 1e-9
+    t_published = float(kv["published_time"]) - t1 * 1e-9
     t_req = (t_change - t1) * 1e-9
-    v_req = np.interp(t_req, first["t"], first["v"])
-    assert t_req - 1.0 / v_req - 1.0 < t_from_first < t_req
+    assert t_req < t_arrived <= t_start < t_published
+    assert float(kv["latency_total_s"]) == pytest.approx(t_published - t_arrived, abs=2e-3)
+    # every NLP was built at start-up: the replan neither built one nor waited for one
+    assert float(kv["latency_build_s"]) == 0.0 and float(kv["latency_wait_prebuild_s"]) == 0.0
+
+    # its stamp is the time the car is at its first point, a point of the first plan just
+    # behind the car (1 m, at the sample at or before) when the replan was solved: so it is
+    # the first plan's time of that point, and that point is 1 m (plus at most a sample)
+    # behind where the first plan has the car between the start of the replan and its
+    # publication (no odometry: the planner has the car where the first plan has it by its
+    # clock)
+    t_from_first = (msg.header.stamp.sec * 1e9 + msg.header.stamp.nanosec - t1) * 1e-9
     i0 = int(np.argmin(np.abs(first["t"] - t_from_first)))
     assert first["t"][i0] == pytest.approx(t_from_first, abs=1e-6)
     assert second["x"][0] == pytest.approx(first["x"][i0], abs=1e-6)
-    # up to the seam, replan_lookahead_s after the request, it is the first plan (same
-    # speed, acceleration and time); after it the sportier plan
-    lookahead = defaults("planner")["replan_lookahead_s"]
-    assert lookahead > 0
-    before = second["t"] + t_from_first < t_req + lookahead - 0.05
-    assert before.sum() >= 3
+    s_first = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(first["x"]),
+                                                        np.diff(first["y"])))])
+    s_point = s_first[i0]
+    s_car_start, s_car_published = np.interp([t_start, t_published], first["t"], s_first)
+    ds = float(np.max(np.diff(s_first)))
+    assert s_car_start - 1.0 - ds - 1e-3 <= s_point <= s_car_published - 1.0 + 1e-3
+    # up to the seam, where the first plan has the car the lookahead after the start of the
+    # replan, it is the first plan (same speed, acceleration and time); after it the
+    # sportier plan
+    t_seam = t_start + float(kv["lookahead_s"])
+    before = second["t"] + t_from_first < t_seam - 0.05
+    # all of the first plan's samples from the first point to the seam (one within 0.3 m of
+    # the seam may be left out), at least the first point and the one behind the car
+    n_prefix = int(np.sum((first["t"] >= t_from_first - 1e-6) & (first["t"] < t_seam - 0.05)))
+    assert before.sum() >= max(n_prefix - 1, 2)
     for col in ("x", "v", "a_x"):
         np.testing.assert_allclose(second[col][before], np.interp(
             second["t"][before] + t_from_first, first["t"], first[col]), atol=0.02)
+    after = second["t"] + t_from_first > t_seam + 0.5
+    assert np.any(np.abs(second["v"][after] - np.interp(
+        second["t"][after] + t_from_first, first["t"], first["v"])) > 0.1)
     # no step anywhere, the seam included: speed and acceleration change within the
     # (more lenient) aggressive limits from point to point
     dt = np.diff(second["t"])
@@ -114,19 +157,6 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     assert agg.a_x_min * 1.05 < a_meas.min() and a_meas.max() < agg.a_x_max * 1.05
     assert np.max(np.abs(np.diff(second["a_x"]) / dt)) < agg.j_x_max * 1.05
     assert second["t"][-1] + t_from_first < first["t"][-1]        # sportier: sooner there
-
-    def stitched_reported():
-        if not len(diags):
-            return False
-        kv = {v.key: v.value for v in diags.last().status[0].values}
-        return kv.get("stitched") == "1" and kv.get("plans") == "2"
-
-    client.wait_for(stitched_reported, timeout=20, what="the stitched replan on /diagnostics")
-    kv = {v.key: v.value for v in diags.last().status[0].values}
-    assert kv["seam_passed"] == "0" and kv["last_start"] == "stitch"
-    # the lookahead is the parameter, or longer after slow plans (1.5 x the latency)
-    assert lookahead <= float(kv["lookahead_s"]) <= max(lookahead, 4.0)
-    assert 0.0 < float(kv["replan_latency_s"]) < float(kv["lookahead_s"])
 
     # a reference path that cannot be planned on: refused, the last trajectory stays
     bad = xy_to_path([1.0, 1.0], [2.0, 2.0], [0.0, 0.0], msg.header.stamp, "map")

@@ -308,3 +308,30 @@ def test_deterministic_and_thread_safe(planner, s_curve):
     assert len(out) == 2
     for p in out:
         assert np.allclose(p.v, ref.v, atol=1e-6)
+
+
+def test_prebuilt_nlps_give_the_same_plans_and_build_nothing_later(s_curve):
+    """The planner node builds every NLP size at start-up (prebuild_nlps): the plans must be
+    bitwise those of a planner that builds each size when first needed, and a plan after
+    warm_up() spends no time building."""
+    cfg = PlannerConfig(sizes=tuple(range(32, 129, 16)), window=128)
+    lazy, ahead = VelocityPlanner(cfg), VelocityPlanner(cfg)
+    assert ahead.warm_up() > 0 and ahead.unbuilt_sizes() == []
+    built = ahead.build_seconds
+    assert built > 0
+    first = lazy.plan(s_curve, preset("aggressive"))
+    assert lazy.build_seconds > 0
+    i = int(np.searchsorted(first.s, 150.0))
+
+    def plans(p):
+        return [p.plan(s_curve, preset("aggressive")),
+                p.plan(s_curve, preset("cautious"), v0=float(first.v[i]), a0=float(first.a_x[i]),
+                       s0=float(first.s[i]), end="free", fallback_opm=preset("aggressive"))]
+
+    on_demand, prebuilt = plans(lazy), plans(ahead)
+    assert ahead.build_seconds == built
+    for a, b in zip(on_demand, prebuilt):
+        assert a.nodes == b.nodes and a.iterations == b.iterations
+        for c in COLUMNS:
+            np.testing.assert_array_equal(getattr(a, c), getattr(b, c))
+        assert b.build_time_s == 0.0

@@ -7,7 +7,9 @@ replan_lookahead_s after the request and is published stitched to the last plan 
 behind the car to that start: opm_control/planning/stitch.py), so the trajectory the controller
 follows stays continuous; otherwise it starts from the vehicle's current state. Solves run in
 a worker thread, so the executor keeps serving; a failed solve keeps the last good trajectory
-and says why on /diagnostics.
+and says why on /diagnostics. The worker builds the NLPs of every size at start-up, before the
+first plan (prebuild_nlps), so that no replan waits for a build; /diagnostics says where the
+last plan's time from the request to the publication went (latency_*).
 """
 from __future__ import annotations
 
@@ -65,10 +67,23 @@ DESCRIPTIONS = {
     "replan_lookahead_s": "a replan on the same route starts where the last plan has the car "
                           "this long (s) after the request, and is stitched to the last plan; "
                           "must exceed the solve time; 0: start at the car",
-    "prebuild_nlps": "after a plan, build the NLP sizes not built yet while idle, nearest "
-                     "to the plan's size first (a replan then builds none)",
+    "prebuild_nlps": "build every NLP size at start-up, before the first plan (about 3 s of "
+                     "CPU), so that no replan builds one or waits for one; false: build "
+                     "each size when a plan first needs it",
     "diagnostics_period": "seconds between /diagnostics messages",
 }
+
+
+@dataclass
+class _Request:
+    """The oldest unanswered request; requests merged into one replan keep its times (the
+    latency reported is the longest any of them waited). Node clock (ns) and seconds."""
+    why: str
+    arrived_ns: int             # the callback began (the message was taken from DDS)
+    queued_ns: int              # handed to the worker (after reading and smoothing a path)
+    route_s: float = 0.0        # reading and smoothing the path(s), wall time
+    delivery_s: float = float("nan")   # a path: its header stamp to arrival
+    wait_prebuild_s: float = 0.0       # of the wait for the worker: prebuilding an NLP
 
 
 @dataclass
@@ -96,13 +111,16 @@ class PlannerNode(Node):
         self._route_version = 0
         self._opm: OPM | None = None
         self._odom: tuple[int, float, float, float] | None = None  # (stamp ns, x, y, v)
-        self._pending: str | None = None
+        self._pending: _Request | None = None
         self._plan: _Plan | None = None
         self._stats = {"plans": 0, "failures": 0, "last_error": "", "status": "waiting",
                        "stitched": 0, "seam_passed": 0, "replan_latency_s": float("nan"),
-                       "lookahead_s": float("nan"), "start": ""}
+                       "lookahead_s": float("nan"), "start": "", "latency": {},
+                       "prebuilt": 0, "prebuild_sizes": 0, "prebuild_s": 0.0,
+                       "prebuild_cpu_s": 0.0}
         self._latencies: deque[float] = deque(maxlen=LATENCY_PLANS)   # s, node clock
-        self._warm_todo: list[int] = []     # NLP sizes to build while idle
+        if cfg["prebuild_nlps"]:
+            self._stats["prebuild_sizes"] = len(self._planner.unbuilt_sizes())
         self._running = True
 
         self._pub_traj = self.create_publisher(MultiDOFJointTrajectory, topics.TRAJECTORY,
@@ -126,6 +144,7 @@ class PlannerNode(Node):
 
     # -- inputs -------------------------------------------------------------------------------
     def _on_opm(self, msg: Float64MultiArray) -> None:
+        arrived = self.get_clock().now().nanoseconds
         try:
             opm = opm_from_msg(msg)
         except ValueError as exc:
@@ -135,22 +154,30 @@ class PlannerNode(Node):
             if opm == self._opm:
                 return
             self._opm = opm
-            self._request("new OPM")
+            self._request("new OPM", arrived)
 
     def _on_path(self, msg: PathMsg) -> None:
+        arrived = self.get_clock().now().nanoseconds
+        t0 = time.perf_counter()
         x, y = path_to_xy(msg)
         try:
             route = Route.from_polyline(x, y, closed=bool(self._cfg["closed"]))
         except (PlanningError, ValueError) as exc:
             self._fail(f"ignored reference path: {exc}")
             return
-        self._set_route(route, f"reference path of {len(x)} poses")
+        stamp = Time.from_msg(msg.header.stamp).nanoseconds
+        self._set_route(route, f"reference path of {len(x)} poses", arrived,
+                        time.perf_counter() - t0,
+                        (arrived - stamp) * 1e-9 if stamp else float("nan"))
 
-    def _set_route(self, route: Route, what: str) -> None:
+    def _set_route(self, route: Route, what: str, arrived_ns: int | None = None,
+                   route_s: float = 0.0, delivery_s: float = float("nan")) -> None:
+        if arrived_ns is None:
+            arrived_ns = self.get_clock().now().nanoseconds
         with self._lock:
             self._route = route
             self._route_version += 1
-            self._request(what)
+            self._request(what, arrived_ns, route_s, delivery_s)
         self.get_logger().info(f"{what}: {route.length:.0f} m, smoothed within "
                                f"{route.max_deviation_m:.3f} m")
 
@@ -160,10 +187,17 @@ class PlannerNode(Node):
         with self._lock:
             self._odom = (stamp, msg.pose.pose.position.x, msg.pose.pose.position.y, v)
 
-    def _request(self, why: str) -> None:
+    def _request(self, why: str, arrived_ns: int, route_s: float = 0.0,
+                 delivery_s: float = float("nan")) -> None:
         """Ask the worker for a (re)plan; called with the lock held. Requests that arrive
-        during a solve are merged into one replan from the newest inputs."""
-        self._pending = why
+        during a solve are merged into one replan from the newest inputs (and the oldest
+        one's times)."""
+        now = self.get_clock().now().nanoseconds
+        if self._pending is None:
+            self._pending = _Request(why, arrived_ns, now, route_s, delivery_s)
+        else:
+            self._pending.why = why
+            self._pending.route_s += route_s
         self._wake.notify()
 
     # -- the worker -----------------------------------------------------------------------------
@@ -171,40 +205,62 @@ class PlannerNode(Node):
         return self._pending is not None and self._opm is not None and self._route is not None
 
     def _work(self) -> None:
+        if self._cfg["prebuild_nlps"]:
+            self._prebuild()
         while True:
-            warm = None
             with self._lock:
                 while self._running and not self._ready():
-                    if self._warm_todo:
-                        warm = self._warm_todo.pop(0)
-                        break
                     self._wake.wait(0.5)
                 if not self._running:
                     return
-                if warm is None:
-                    why, self._pending = self._pending, None
-                    route, opm, odom, prev = self._route, self._opm, self._odom, self._plan
-            if warm is not None:
-                # idle: build one more NLP size (~0.1 s each), so that a replan, which often
-                # needs a size the last plan did not, does not build it while the car waits
-                self._planner.warm_up([warm])
-                continue
+                req, self._pending = self._pending, None
+                route, opm, odom, prev = self._route, self._opm, self._odom, self._plan
             try:
-                self._replan(why, route, opm, odom, prev)
+                self._replan(req, route, opm, odom, prev)
             except Exception as exc:  # noqa: BLE001 - the worker must survive a bad replan
-                self._fail(f"plan failed ({why}) unexpectedly; keeping the last trajectory: "
-                           f"{type(exc).__name__}: {exc}")
+                self._fail(f"plan failed ({req.why}) unexpectedly; keeping the last "
+                           f"trajectory: {type(exc).__name__}: {exc}")
 
-    def _replan(self, why: str, route: Route, opm: OPM,
+    def _prebuild(self) -> None:
+        """Build the NLP of every size before the first plan. A build cannot be interrupted
+        (casadi's symbolic derivatives and IPOPT's set-up, 0.01-0.3 s of CPU per size, and
+        casadi's symbolics are not thread-safe, so it cannot run beside a solve either): built
+        while driving, between plans, it made a replan wait for it (or build the size it
+        needed itself), seconds of wall time on a loaded machine (docs/nodes.md, planner)."""
+        todo = self._planner.unbuilt_sizes()
+        t0, cpu0 = time.perf_counter(), time.thread_time()
+        for n in todo:
+            if not self._running:
+                return
+            b0 = self.get_clock().now().nanoseconds
+            self._planner.warm_up([n])
+            b1 = self.get_clock().now().nanoseconds
+            with self._lock:
+                self._stats["prebuilt"] += 1
+                self._stats["prebuild_s"] = time.perf_counter() - t0
+                self._stats["prebuild_cpu_s"] = time.thread_time() - cpu0
+                if self._pending is not None:   # a request (the first plan) waited for it
+                    self._pending.wait_prebuild_s += (
+                        b1 - max(b0, self._pending.queued_ns)) * 1e-9
+        self.get_logger().info(
+            f"built the NLPs of {len(todo)} sizes in {time.perf_counter() - t0:.1f} s "
+            f"({time.thread_time() - cpu0:.1f} s of CPU); no plan will build one")
+
+    def _replan(self, req: _Request, route: Route, opm: OPM,
                 odom: tuple[int, float, float, float] | None, prev: _Plan | None) -> None:
         """One (re)plan from the inputs taken under the lock; publishes, or reports why not."""
+        why = req.why
         now_ns = self.get_clock().now().nanoseconds
+        t_pick = time.perf_counter()
+        cpu0 = time.thread_time()
+        built0 = self._planner.build_seconds
         start = self._choose_start(route, prev, odom, now_ns)
         if start.stitch:
             s0 = start.s % route.length if route.closed else start.s
             v0, a0 = start.v, start.a
         else:
             s0, v0, a0 = self._start_state(route, prev, odom, now_ns)
+        t_plan = time.perf_counter()
         try:
             # a gentler OPM chosen just before a turn that cannot be driven within it:
             # the core eases over with the previous OPM and flags started_outside
@@ -215,6 +271,9 @@ class PlannerNode(Node):
             self._fail(f"plan failed ({why}); keeping the last trajectory: {exc}")
             return
         done_ns = self.get_clock().now().nanoseconds
+        t_stitch = time.perf_counter()
+        plan_s = t_stitch - t_plan
+        build_s = self._planner.build_seconds - built0
         stamp_ns, note, passed = now_ns, "", False
         if start.stitch:
             with self._lock:
@@ -237,14 +296,14 @@ class PlannerNode(Node):
                 note = (f", the car passed the planned start by {s_car - start.s:.1f} m "
                         f"during the solve (replan_lookahead_s too short)")
         plan = _Plan(profile, route, stamp_ns)
+        t_publish = time.perf_counter()
         with self._lock:
             self._plan = plan
-            if self._cfg["prebuild_nlps"]:
-                self._warm_todo = self._planner.unbuilt_sizes(near=profile.nodes)
             # (without the share of building NLPs, which happens once per size)
             built = min(profile.build_time_s / max(profile.solve_time_s, 1e-9), 1.0)
             self._latencies.append((done_ns - now_ns) * 1e-9 * (1.0 - built))
             self._stats["plans"] += 1
+            plan_no = self._stats["plans"]
             self._stats["status"] = profile.status
             self._stats["start"] = start.reason
             if prev is not None:
@@ -256,8 +315,28 @@ class PlannerNode(Node):
         stamp = Time(nanoseconds=stamp_ns).to_msg()
         frame = self._cfg["frame_id"]
         self._pub_traj.publish(profile_to_trajectory(profile, stamp, frame))
+        published_ns = self.get_clock().now().nanoseconds
+        t_published = time.perf_counter()
         self._pub_path.publish(xy_to_path(profile.x, profile.y, profile.heading, stamp,
                                           frame))
+        # where the time from the request to the publication went (docs/nodes.md, planner)
+        latency = {"request": why, "plan": plan_no,
+                   "request_time": req.arrived_ns * 1e-9,
+                   "start_time": now_ns * 1e-9,
+                   "published_time": published_ns * 1e-9,
+                   "total_s": (published_ns - req.arrived_ns) * 1e-9,
+                   "delivery_s": req.delivery_s,
+                   "route_s": req.route_s,
+                   "wait_s": (now_ns - req.queued_ns) * 1e-9,
+                   "wait_prebuild_s": req.wait_prebuild_s,
+                   "start_s": t_plan - t_pick,
+                   "build_s": build_s,
+                   "solve_s": plan_s - build_s,
+                   "stitch_s": t_publish - t_stitch,
+                   "publish_s": t_published - t_publish,
+                   "cpu_s": time.thread_time() - cpu0}
+        with self._lock:
+            self._stats["latency"] = latency
         if profile.started_outside:
             note += (f", started outside the OPM ({', '.join(profile.outside_reasons)}); "
                      f"inside from s={profile.inside_from_s:.0f} m")
@@ -367,8 +446,11 @@ class PlannerNode(Node):
         status = DiagnosticStatus(name="planner: velocity profile", hardware_id="opm_control")
         if plan is None:
             status.level = DiagnosticStatus.ERROR if stats["failures"] else DiagnosticStatus.WARN
+            building = stats["prebuilt"] < stats["prebuild_sizes"]
             status.message = ("no plan: " + ("waiting for the OPM" if opm is None else
                                              "waiting for a route" if not have_route else
+                                             f"building the NLPs ({stats['prebuilt']} of "
+                                             f"{stats['prebuild_sizes']})" if building else
                                              "solving"))
         elif stats["last_error"]:
             status.level = DiagnosticStatus.WARN
@@ -381,7 +463,15 @@ class PlannerNode(Node):
               "last_start": stats["start"], "stitched": stats["stitched"],
               "seam_passed": stats["seam_passed"],
               "replan_latency_s": f"{stats['replan_latency_s']:.3f}",
-              "lookahead_s": f"{stats['lookahead_s']:.3f}"}
+              "lookahead_s": f"{stats['lookahead_s']:.3f}",
+              "prebuilt": stats["prebuilt"], "prebuild_s": f"{stats['prebuild_s']:.3f}",
+              "prebuild_cpu_s": f"{stats['prebuild_cpu_s']:.3f}"}
+        for k, v in stats["latency"].items():
+            # the last plan's request-to-publication time and where it went; request_time,
+            # start_time, published_time: node clock (s)
+            kv[k if k.endswith("_time") else "latency_" + k] = (
+                v if isinstance(v, (str, int)) else f"{v:.6f}" if k.endswith("_time")
+                else f"{v:.4f}")
         if plan is not None:
             p = plan.profile
             kv.update(solve_time_s=f"{p.solve_time_s:.4f}", travel_time_s=f"{p.travel_time_s:.2f}",

@@ -22,6 +22,7 @@ No rclpy; casadi only.
 from __future__ import annotations
 
 import threading
+import time
 from dataclasses import dataclass
 
 import casadi as ca
@@ -104,19 +105,23 @@ def build(n: int, ipopt_options: dict) -> Template:
 
 
 class TemplateCache:
-    """Built solvers by size; building takes 30-300 ms, so each size is built once."""
+    """Built solvers by size; building takes 20-300 ms of CPU, so each size is built once.
+    ``built_s``: wall time spent building so far (s)."""
 
     def __init__(self, ipopt_options: dict):
         self._options = dict(ipopt_options)
         self._templates: dict[int, Template] = {}
         self._lock = threading.Lock()
+        self.built_s = 0.0
 
     def get(self, n: int) -> Template:
         with self._lock:
             t = self._templates.get(n)
             if t is None:
+                t0 = time.perf_counter()
                 t = build(n, self._options)
                 self._templates[n] = t
+                self.built_s += time.perf_counter() - t0
             return t
 
     def sizes(self) -> list[int]:

@@ -265,6 +265,11 @@ class VelocityPlanner:
             self._cache.get(int(n))
         return time.perf_counter() - t0
 
+    @property
+    def build_seconds(self) -> float:
+        """Wall time this planner has spent building NLPs so far (s)."""
+        return self._cache.built_s
+
     def unbuilt_sizes(self, near: int | None = None) -> list[int]:
         """The configured NLP sizes not built yet; with ``near``, nearest to it first (a
         replan needs about as many nodes as the plan before it, more in a transition)."""
