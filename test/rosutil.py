@@ -124,3 +124,24 @@ class ClientNode:
         self._thread.join(timeout=5.0)
         self._executor.remove_node(self.node)
         self.node.destroy_node()
+
+
+class Latest:
+    """Every message of a topic the client node receives, in order (thread-safe)."""
+
+    def __init__(self, client: ClientNode, msg_type, topic: str, qos):
+        self.lock = threading.Lock()
+        self.msgs: list = []
+        client.node.create_subscription(msg_type, topic, self._on, qos)
+
+    def _on(self, msg) -> None:
+        with self.lock:
+            self.msgs.append(msg)
+
+    def __len__(self) -> int:
+        with self.lock:
+            return len(self.msgs)
+
+    def last(self):
+        with self.lock:
+            return self.msgs[-1]

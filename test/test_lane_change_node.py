@@ -18,6 +18,8 @@ from opm_control.ros.convert import path_to_xy, yaw_to_quaternion
 from opm_control.ros.params import defaults
 from opm_control.ros.qos import LATCHED, STREAM
 
+from rosutil import Latest
+
 pytestmark = pytest.mark.ros
 
 LANE = 3.5
@@ -28,25 +30,6 @@ SRV_RIGHT = f"/{topics.LANE_CHANGE_NODE}/{topics.CHANGE_RIGHT[2:]}"
 def write_straight(path, length=600.0):
     path.write_text("# x,y\n" + "\n".join(f"{x:.3f},0.000"
                                           for x in np.arange(0.0, length + 1e-9, 2.0)) + "\n")
-
-
-class Latest:
-    def __init__(self, client, msg_type, topic, qos):
-        self.lock = threading.Lock()
-        self.msgs = []
-        client.node.create_subscription(msg_type, topic, self._on, qos)
-
-    def _on(self, msg):
-        with self.lock:
-            self.msgs.append(msg)
-
-    def __len__(self):
-        with self.lock:
-            return len(self.msgs)
-
-    def last(self):
-        with self.lock:
-            return self.msgs[-1]
 
 
 class FakeOdometry:

@@ -19,26 +19,9 @@ from opm_control.planning.route import Route
 from opm_control.ros.convert import trajectory_arrays, xy_to_path, yaw_to_quaternion
 from opm_control.ros.qos import LATCHED, STREAM
 
+from rosutil import Latest
+
 pytestmark = pytest.mark.ros
-
-
-class Latest:
-    def __init__(self, client, msg_type, topic, qos):
-        self.lock = threading.Lock()
-        self.msgs = []
-        client.node.create_subscription(msg_type, topic, self._on, qos)
-
-    def _on(self, msg):
-        with self.lock:
-            self.msgs.append(msg)
-
-    def __len__(self):
-        with self.lock:
-            return len(self.msgs)
-
-    def last(self):
-        with self.lock:
-            return self.msgs[-1]
 
 
 def test_new_path_while_driving_plans_from_the_cars_state(procs, client, tmp_path):

@@ -1,7 +1,6 @@
 """The `planner` node as a separate process: an OPM in, a trajectory out; a new OPM gives a
 replan stitched to the first one (the first plan up to replan_lookahead_s after the request,
 then the new one); a bad reference path keeps the last good trajectory."""
-import threading
 
 import numpy as np
 import pytest
@@ -17,6 +16,8 @@ from opm_control.ros.convert import trajectory_arrays, xy_to_path
 from opm_control.ros.params import defaults
 from opm_control.ros.qos import LATCHED
 
+from rosutil import Latest
+
 pytestmark = pytest.mark.ros
 
 
@@ -28,25 +29,6 @@ def write_route(path, length=300.0, radius=40.0):
     x_end, y_end = pts[-1]
     pts += [(x_end, y_end + d) for d in np.arange(2.0, length / 2, 2.0)]
     path.write_text("# x,y\n" + "\n".join(f"{x:.3f},{y:.3f}" for x, y in pts) + "\n")
-
-
-class Latest:
-    def __init__(self, client, msg_type, topic, qos):
-        self.lock = threading.Lock()
-        self.msgs = []
-        client.node.create_subscription(msg_type, topic, self._on, qos)
-
-    def _on(self, msg):
-        with self.lock:
-            self.msgs.append(msg)
-
-    def __len__(self):
-        with self.lock:
-            return len(self.msgs)
-
-    def last(self):
-        with self.lock:
-            return self.msgs[-1]
 
 
 def held(arr, opm, tol=0.01):
