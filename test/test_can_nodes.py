@@ -309,6 +309,23 @@ except (KeyboardInterrupt, ExternalShutdownException):
     pass
 """
 
+#: A node whose CAN bus opens late: python -c LATE_BUS SECONDS MODULE --ros-args ... (the
+#: start-up races of the lockstep: a first frame or a first /clock while a socket still opens).
+LATE_BUS = """
+import runpy, sys, time
+from opm_control.can import bus
+delay, module = float(sys.argv[1]), sys.argv[2]
+defaults = list(bus.BusLink.__init__.__defaults__)      # (own_ids, factory, clock, timeout)
+opener = defaults[1]
+def late(**kwargs):
+    time.sleep(delay)
+    return opener(**kwargs)
+defaults[1] = late
+bus.BusLink.__init__.__defaults__ = tuple(defaults)
+sys.argv = [module] + sys.argv[3:]
+runpy.run_module(module, run_name="__main__", alter_sys=True)
+"""
+
 FLOODER = """
 import json, random, sys, time
 import can
@@ -343,9 +360,12 @@ class Rig:
         self.controller: subprocess.Popen | None = None
         self.client = NsClient(setup.ns, want)
 
-    def start(self, node: str, **params):
-        args = (self.setup.ns.exec_prefix if self.setup.ns is not None else []) + NICE + [
-            sys.executable, "-m", f"opm_control.nodes.{node}", "--ros-args",
+    def start(self, node: str, late_bus_s: float = 0.0, **params):
+        """The node, in the namespace; late_bus_s: its CAN bus opens that much later."""
+        run = ([sys.executable, "-c", LATE_BUS, str(late_bus_s)] if late_bus_s > 0
+               else [sys.executable, "-m"])
+        args = (self.setup.ns.exec_prefix if self.setup.ns is not None else []) + NICE + run + [
+            f"opm_control.nodes.{node}", "--ros-args",
             "-p", f"interface:={self.setup.interface}", "-p", f"channel:={self.setup.channel}"]
         for k, v in params.items():
             args += ["-p", f"{k}:={v}"]
@@ -762,6 +782,67 @@ def test_simulated_clock_faster_than_real_time(rig):
     assert 0.75 * rtf <= ratio <= 1.1 * rtf, ratio
     # the bridge sends (engaged or not) at 100 Hz of simulated time, not of wall time
     assert rates and rates[len(rates) // 2] >= 85, rates
+
+
+@ros
+@pytest.mark.parametrize("start", ["together", "bridge_first_mock_bus_late",
+                                   "mock_first_bridge_bus_late"])
+def test_lockstep_start_up_in_any_order(rig, start):
+    """mock_vehicle in lockstep expecting the bridge, the bridge on its /clock, started in any
+    order: the simulation must hear the bridge and run on. Two start-up races, made certain by
+    a bus that opens late: the bridge answers the mock's first /clock with a frame before the
+    mock's socket is open (the mock must not start its time before its bus is up); the bridge
+    takes its first /clock before its own bus is open (it must not tick that slot, its frame
+    dropped, and then wait for the next slot that the mock, waiting for that frame, never
+    gives). Either was a simulation standing at t=0.01 s forever."""
+    mock = dict(diagnostics_period=0.5, publish_clock="true", lockstep="true",
+                lockstep_expect="can_bridge", lockstep_timeout_s=10.0)
+    bridge = dict(diagnostics_period=0.5, use_sim_time="true")
+    names = lambda: rig.client.run(lambda: rig.client.node.get_node_names())  # noqa: E731
+    t0 = time.monotonic()
+    if start == "together":
+        rig.start(MOCK, **mock)
+        rig.start(BRIDGE, **bridge)
+    elif start == "bridge_first_mock_bus_late":
+        rig.start(BRIDGE, **bridge)
+        rig.wait(lambda: BRIDGE in names(), 30, "the bridge in the ROS graph")
+        rig.start(MOCK, late_bus_s=1.5, **mock)
+    else:
+        rig.start(MOCK, **mock)
+        rig.wait(lambda: rig.mock("bus").get("state") == "up", 30, "the mock's bus up")
+        rig.start(BRIDGE, late_bus_s=3.0, **bridge)
+    rig.wait(lambda: rig.mock("sim").get("lockstep_expecting") == ""
+             and rig.mock("sim").get("lockstep_can_bridge") == "True", 45,
+             "the mock's lockstep to hear the bridge")
+    t_up = time.monotonic()
+    t_sim = float(rig.mock("sim")["t"])
+    rig.wait(lambda: float(rig.mock("sim")["t"]) >= t_sim + 1.0, 20,
+             "1 s of simulated time in lockstep with the bridge")
+    rig.wait(lambda: rig.bridge("rx").get("_message") == "ok", 10,
+             "fresh feedback at the bridge on simulated time")
+    sim = rig.mock("sim")
+    print(f"\n[{rig.setup.kind}, {start}] the lockstep heard the bridge {t_up - t0:.1f} s after "
+          f"the start (simulated t={t_sim:.2f} s then); now t={float(sim['t']):.2f} s, waits "
+          f"{sim['lockstep_waits_can_bridge']}, timeouts {sim['lockstep_timeouts_can_bridge']}")
+    assert sim["lockstep_timeouts_can_bridge"] == "0", sim
+    assert all(p.alive() for p in rig.nodes.values())
+
+
+def test_mock_reads_the_controller_period_without_the_controller_core():
+    """mock_vehicle's lockstep needs the controller's period; it reads it from the file
+    ControllerConfig reads, without importing opm_control.control (filterpy, scipy.stats:
+    most of the node's import time, which the vcan0 VM multiplies by 35)."""
+    from opm_control.control.config import ControllerConfig
+    from opm_control.nodes.mock_vehicle import controller_period
+    assert controller_period() == pytest.approx(ControllerConfig.load(None).dt)
+    from rosutil import PACKAGE_PARENT
+    code = ("import sys, opm_control.nodes.mock_vehicle; "
+            "print(sorted(m for m in sys.modules if m.startswith(('opm_control.control', "
+            "'filterpy', 'scipy.stats'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=str(PACKAGE_PARENT), timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", out.stdout
 
 
 # -- BusLink, the reconnecting bus (no ROS, fake buses) -------------------------------------------

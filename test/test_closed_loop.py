@@ -117,3 +117,36 @@ def _left_behind(res: dict) -> list[str]:
     from opm_control.tools.netns import NetNamespace
     left = [f"namespace {res['netns']}"] if NetNamespace(res["netns"]).exists() else []
     return left + [f"pid {pid}" for pid in res["pids"] if Path(f"/proc/{pid}").exists()]
+
+
+@pytest.mark.closed_loop
+def test_lane_change_during_the_drive(tmp_path):
+    """A lane change on the way (docs/lane_change.md): the lane_change node publishes the route
+    and, when the car passes s = 80 m at cruising speed (aggressive, 13.8 m/s), the recorder
+    calls ~/change_left. The planner replans on the new path from the car's state; the car
+    ends one lane (3.5 m) to the left at the route's end, within 5 cm of the path in force all
+    the way, and its true |a_y| and |j_y| over the manoeuvre stay inside the OPM.
+    Route: 250 m straight, a 45 degree left turn of R 80 m (30 m clothoids), 250 m straight
+    (593 m); the manoeuvre (74 m) lies on the first straight. About 45-60 s of wall time."""
+    route = write_turn_route(tmp_path / "lane_593m.csv", straight_m=250.0, radius_m=80.0,
+                             clothoid_m=30.0, angle_deg=45.0)
+    try:
+        res = run_drive(route, "aggressive", timeout_s=240.0, work_dir=tmp_path / "drive",
+                        name="lane593-aggressive", lane_change_at_s=(80.0, "left"), log=print)
+    except Unavailable as exc:
+        pytest.skip(f"the closed loop needs a network namespace: {exc}")
+    print(json.dumps({k: v for k, v in res.items() if k not in ("opm",)}, indent=1,
+                     default=str))
+    where = _assert_completed(res, as_planned=False)
+    lc = res["lane_change"]
+    assert lc["accepted"], (lc["message"], where)
+    assert lc["new_plan"], f"no plan on the new path {where}"
+    assert lc["lane_to"] == 1 and lc["samples"] > 30, lc
+    assert lc["final_offset_m"] == pytest.approx(3.5, abs=0.05), (lc, where)
+    # the lateral error from the trajectory in force (the new one from its stamp on)
+    assert res["lateral_error_max_m"] <= MAX_LATERAL_M, (res["lateral_error_max_m"], where)
+    assert lc["lateral_error_max_m"] <= MAX_LATERAL_M, (lc, where)
+    opm = load_presets()["aggressive"].opm
+    assert lc["max_abs_a_y"] <= opm.a_y_max, (lc, where)
+    assert lc["max_abs_j_y"] <= opm.j_y_max, (lc, where)    # mean over each 0.1 s
+    assert res["accel_compliance_pct"] >= MIN_ACCEL_PCT, (res["accel_compliance_pct"], where)

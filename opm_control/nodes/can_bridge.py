@@ -30,6 +30,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray
@@ -82,6 +83,9 @@ SIM_TIME_EPS = 1e-6
 #: Under use_sim_time, wall-clock s a tick waits for the reader thread to take the feedback
 #: of the slot before (see _await_reader).
 READER_WAIT_S = 0.05
+#: Under use_sim_time, wall-clock s a tick of an engaged bridge waits for its executor to take
+#: a command when the newest is half the command timeout old (see _await_command).
+COMMAND_WAIT_S = 1.0
 #: /clock messages remembered to stamp frames by their arrival (at 100 Hz: 0.64 s).
 CLOCK_HISTORY = 64
 #: auto_engage waits for this long a stretch of healthy feedback, s.
@@ -126,6 +130,8 @@ class CanBridgeNode(Node):
         self._auto_engage = bool(cfg["auto_engage"])
         self._healthy_since: float | None = None
         self._lock = threading.Lock()
+        # notified (with _lock held) when a frame or a command has been taken
+        self._news = threading.Condition(self._lock)
         self._state_lock = threading.Lock()
 
         # bookkeeping (under the lock)
@@ -134,6 +140,7 @@ class CanBridgeNode(Node):
         self._latencies: deque = deque(maxlen=window)     # s command arrival -> its frame sent
         self._last_send: float | None = None
         self._cmd_arrival: float | None = None            # _tick_time(), not yet sent
+        self._cmd_time = -math.inf                        # _now() of the newest command
         self._commands = 0
         self._bad_commands = 0
         self._last_bad_command = ""
@@ -192,6 +199,12 @@ class CanBridgeNode(Node):
                                              start_parameter_services=False,
                                              enable_rosout=False)
         self._clock_node.create_subscription(Clock, topics.CLOCK, self._on_clock, CLOCK_QOS)
+        # The node's own clock follows the helper's /clock too (set in _on_clock): rclpy's
+        # /clock subscription of use_sim_time, a second one in this process, costs the
+        # executor a callback per /clock (100 Hz of simulated time) for the same time.
+        for sub in list(self.subscriptions):
+            if sub.topic_name == topics.CLOCK:
+                self.destroy_subscription(sub)
         self._clock_exec = SingleThreadedExecutor(context=self.context)
         self._clock_exec.add_node(self._clock_node)
         threading.Thread(target=self._spin_clock, name="clock", daemon=True).start()
@@ -207,6 +220,7 @@ class CanBridgeNode(Node):
         if t >= self._sim_now or t < self._sim_now - 1.0:   # ignore reordering, follow a reset
             self._sim_now = t
             self._clock_walls.append((time.time(), t))
+            self.get_clock().set_ros_time_override(Time.from_msg(msg.clock))
         self._clock_tick.set()
 
     def _frame_time(self, frame) -> float:
@@ -233,6 +247,7 @@ class CanBridgeNode(Node):
         now = self._frame_time(frame)
         with self._lock:
             self.bridge.receive(frame, now)
+            self._news.notify_all()
 
     def _on_command(self, msg: JointState) -> None:
         now = self._now()
@@ -248,7 +263,9 @@ class CanBridgeNode(Node):
             return
         with self._lock:
             self.bridge.set_command(cmd)
+            self._cmd_time = now
             self._commands += 1
+            self._news.notify_all()
             if self._cmd_arrival is None:
                 self._cmd_arrival = self._tick_time()
 
@@ -319,6 +336,8 @@ class CanBridgeNode(Node):
             else:
                 self._loop_steady()
         except Exception as exc:  # a bug: say so loudly; the car's command timeout takes over
+            if self._stop.is_set() or not self.context.ok():
+                return                    # shutting down (SIGINT ends the context first)
             self.get_logger().fatal(f"send loop failed, no more command frames: {exc!r}")
             raise
 
@@ -351,6 +370,12 @@ class CanBridgeNode(Node):
             if now <= SIM_TIME_EPS:          # no /clock yet
                 woken.wait(0.05)
                 continue
+            if due is None and not self.link.up:
+                # the first tick waits for the bus: on simulated time a slot is ticked once,
+                # and mock_vehicle's lockstep waits for the frame of the slot, so a first
+                # frame dropped by a bus still opening would never be sent again
+                woken.wait(0.05)
+                continue
             if due is None or now < due - 2 * period:   # first tick, or time went back
                 due = now - SIM_TIME_EPS
             if now < due:
@@ -368,6 +393,7 @@ class CanBridgeNode(Node):
                 with self._lock:
                     self._late_ticks += 1        # a slot filled after /clock passed it
             self._await_reader(due)
+            self._await_command(due)
             self._tick(due)
             due += period
 
@@ -380,16 +406,39 @@ class CanBridgeNode(Node):
         feedback timeout that is the host's, not the car's. Frames that do not come are
         still judged missing, READER_WAIT_S later."""
         want = due - self._period - SIM_TIME_EPS
-        deadline = time.monotonic() + READER_WAIT_S
-        while True:
-            with self._lock:
-                checkers = self.bridge.rx.monitor.checkers
-                behind = [k for k in self._per_slot if k in checkers
-                          and checkers[k].last_accepted is not None
-                          and want - self._period <= checkers[k].last_accepted < want]
-            if not behind or time.monotonic() >= deadline or self._stop.is_set():
-                return
-            time.sleep(0.0005)
+        checkers = self.bridge.rx.monitor.checkers
+
+        def behind() -> bool:
+            return any(k in checkers and checkers[k].last_accepted is not None
+                       and want - self._period <= checkers[k].last_accepted < want
+                       for k in self._per_slot)
+        self._await_news(behind, READER_WAIT_S)
+
+    def _await_command(self, due: float) -> None:
+        """Under sim time, engaged: before the tick of slot ``due``, give the executor up to
+        COMMAND_WAIT_S (wall clock) to take a newer command when the newest it took arrived
+        half the command timeout or more before ``due``. In lockstep the controller has
+        sent a command within its period (20 ms) of every instant before the instant moves
+        on (mock_vehicle waits for it), but this node's executor takes it in its own time:
+        measured on a loaded host, it fell 100 ms of simulated time behind this thread (10
+        lockstep slots) and the bridge stopped for a stale command that had been sent. A
+        controller that is really gone still makes the command stale, COMMAND_WAIT_S per
+        slot later."""
+        limit = 0.5 * self.bridge.safety.cfg.command_timeout_s
+        self._await_news(lambda: self.bridge.safety.state is SafetyState.ENGAGED
+                         and due - self._cmd_time >= limit, COMMAND_WAIT_S)
+
+    def _await_news(self, waiting, timeout: float) -> None:
+        """Wait (wall clock, at most timeout) while waiting() holds, evaluated under the lock
+        and again whenever a frame or a command has been taken (no polling: in the emulated
+        vcan0 VM every wake-up is dear)."""
+        deadline = time.monotonic() + timeout
+        with self._news:
+            while waiting() and not self._stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return
+                self._news.wait(left)
 
     def _tick(self, now: float | None = None) -> None:
         if now is None:

@@ -21,10 +21,16 @@ of that instant, so a drive is the same on a fast host, a loaded one and an emul
 
 A peer is waited for once it has shown itself (a frame, a command); when it has not answered
 within lockstep_timeout_s it is taken as gone (counted, logged) until it shows again, so a
-node that died or was never started cannot freeze the car's world. The peers of
-lockstep_expect are waited for from the first /clock on, however long they take to start
-(the bridge: its first frame; the controller: its /control/command publisher), so the
-simulation does not run ahead, burning the CPU the starting nodes need.
+node that died or was never started cannot freeze the car's world. Until the peers of
+lockstep_expect have shown themselves (the bridge: its first command frame; the controller:
+its first /control/command), however long they take to start, the simulated time creeps: one
+/clock step per LOCKSTEP_CREEP_S of wall time, so the simulation does not run ahead, burning
+the CPU the starting nodes need, yet a starting peer always gets a new instant to answer (a
+peer answers each instant once: standing still at one instant, an answer lost there, as a
+frame sent before the receiving socket was open, would hold the simulation forever).
+
+With publish_clock the simulated time starts only once this node's bus is up: a peer that
+answers the first /clock must not answer into a socket that is not open yet.
 """
 from __future__ import annotations
 
@@ -34,8 +40,10 @@ import threading
 import time
 from collections import deque
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import AccelStamped
 from nav_msgs.msg import Odometry
@@ -49,7 +57,7 @@ from .. import topics
 from ..can import COMMAND_KINDS, FEEDBACK_KINDS, Codec
 from ..can.bus import BusConfig, BusLink
 from ..can.records import Kind
-from ..control.config import ControllerConfig
+from ..paths import config_path
 from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_from_msg,
                            time_msg)
 from ..ros.params import declare as declare_from_config
@@ -77,8 +85,9 @@ DESCRIPTIONS = {
     "lockstep": "with publish_clock: after each /clock wait for the bridge's command frame "
                 "and the controller's command of that instant",
     "lockstep_timeout_s": "wall-clock s a peer may take to answer before it is taken as gone",
-    "lockstep_expect": "comma-separated peers (can_bridge, controller) waited for from the "
-                       "first /clock on, however long they take to start",
+    "lockstep_expect": "comma-separated peers (can_bridge, controller) the simulated time "
+                       "creeps for (one /clock step per 0.1 s) until they have shown "
+                       "themselves, however long they take to start",
     "clock_rate_hz": "rate of /clock, Hz of simulated time (at most the model rate)",
     "ground_truth_rate_hz": "rate of /sim/ground_truth*, Hz of simulated time",
     "world_frame": "frame_id of the odometry poses",
@@ -105,10 +114,31 @@ CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
 #: Wall-clock seconds the simulation may fall behind before it gives up catching up (on the
 #: wall clock; with publish_clock it slips after two steps).
 MAX_LAG_S = 0.1
-#: Wall-clock seconds of a lockstep wait after which /clock is published again.
+#: Wall-clock seconds of a lockstep wait after which /clock is published again, at the least;
+#: at the most LOCKSTEP_REPEAT_MAX_S. The first repeat comes after 3 times the usual answer
+#: time (a running mean), each next one after twice the last interval: a repeat goes to every
+#: subscriber of /clock (six in the closed loop), and in the emulated vcan0 VM, where answers
+#: take 0.1-0.5 s, a repeat every 50 ms was most of the DDS traffic.
 LOCKSTEP_REPEAT_S = 0.05
+LOCKSTEP_REPEAT_MAX_S = 1.0
+#: While a peer of lockstep_expect has not shown itself: wall-clock seconds per /clock step
+#: (the simulated time creeps, at 0.1 x real time with /clock at 100 Hz).
+LOCKSTEP_CREEP_S = 0.1
 #: Seconds the process may take to shut down after close() (see arm_shutdown_guard).
 SHUTDOWN_GRACE_S = 5
+
+
+def controller_period() -> float:
+    """s, the controller's step period (config/controller.yaml controller.rate_hz), from the
+    file ControllerConfig.load(None) reads, without importing the controller core: its
+    estimator imports filterpy and scipy.stats, measured 60 % of this node's import time (on
+    the host 1.4 s; in the emulated vcan0 VM, where scipy.stats alone took 30-100 s)."""
+    top = Path(__file__).resolve().parents[2]
+    path = top / "config" / "controller.yaml"
+    if not ((top / "package.xml").is_file() and path.is_file()):
+        path = config_path("controller.yaml")
+    doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+    return 1.0 / float(doc["controller"]["rate_hz"])
 
 
 def scaled_sensors(sp: SensorParams, k: float, seed: int) -> SensorParams:
@@ -190,7 +220,7 @@ class MockVehicleNode(Node):
         self._cmd_id = codec.frame_id(Kind.STEERING_COMMAND)   # the fastest command: 100 Hz
         self._cmd_frames = 0                 # steering command frames received (all time)
         self._ctl_stamp = -math.inf          # s, stamp of the newest /control/command
-        self._ctl_period = ControllerConfig.load(None).dt
+        self._ctl_period = controller_period()
         self._peers = {"can_bridge": False, "controller": False}   # shown, not gone
         expect = [p.strip() for p in str(cfg["lockstep_expect"]).split(",") if p.strip()]
         unknown = sorted(set(expect) - set(self._peers))
@@ -203,6 +233,8 @@ class MockVehicleNode(Node):
         self._lock_waits = {k: 0 for k in self._peers}              # slots waited for
         self._lock_timeouts = {k: 0 for k in self._peers}
         self._lock_wait_s = 0.0              # wall-clock s spent waiting, all peers
+        self._answer_s = 0.0                 # running mean of a lockstep wait, wall-clock s
+        self._clock_repeats = 0
 
         self._pub_odom = self.create_publisher(Odometry, topics.ODOMETRY, STREAM)
         self._pub_gt = self.create_publisher(Odometry, topics.GROUND_TRUTH, STREAM)
@@ -318,7 +350,10 @@ class MockVehicleNode(Node):
         ctl_due = t - self._ctl_period + 0.5 * self.mock.dt * self._clock_every
         start = time.monotonic()
         deadline = start + self._lockstep_timeout
+        interval = max(LOCKSTEP_REPEAT_S, 3.0 * self._answer_s)
+        repeat_at = start + interval
         waited = set()
+        answered = False
         with self._sync:
             while not self._stop.is_set():
                 missing = []
@@ -326,19 +361,18 @@ class MockVehicleNode(Node):
                     missing.append("can_bridge")
                 if self._peers["controller"] and self._ctl_stamp < ctl_due:
                     missing.append("controller")
-                if "controller" in self._expected and self.count_publishers(
-                        topics.CONTROL_COMMAND) > 0:
-                    # up (its publisher exists); its first command needs simulated time to
-                    # reach its first period, so from here it is waited for once it commands
-                    self._expected.discard("controller")
-                    self.get_logger().info("lockstep: controller is up")
                 if not missing and not self._expected:
+                    answered = True
                     break
                 waited.update(missing)
-                left = deadline - time.monotonic()
-                if self._expected:             # still starting: no deadline
-                    deadline = time.monotonic() + self._lockstep_timeout
-                    left = LOCKSTEP_REPEAT_S
+                now = time.monotonic()
+                if not missing and now - start >= LOCKSTEP_CREEP_S:
+                    # a peer still starting: the next instant (its answer to this one may
+                    # have been lost, or it needs the time to move: a timer's first period)
+                    break
+                left = deadline - now
+                if not missing:
+                    left = start + LOCKSTEP_CREEP_S - now
                 elif left <= 0:
                     for peer in missing:
                         self._peers[peer] = False
@@ -347,14 +381,20 @@ class MockVehicleNode(Node):
                         f"lockstep: no answer from {', '.join(missing)} at t={t:.3f} s within "
                         f"{self._lockstep_timeout:g} s; going on without until it shows again")
                     break
-                self._sync.wait(min(left, LOCKSTEP_REPEAT_S))
-                if time.monotonic() - start >= LOCKSTEP_REPEAT_S:
+                self._sync.wait(max(min(left, repeat_at - time.monotonic()), 0.0005))
+                if time.monotonic() >= repeat_at:
                     # a subscriber that lost the message (best effort: rclpy's own /clock
                     # subscription) gets it again
                     self._pub_clock.publish(Clock(clock=time_msg(t)))
+                    self._clock_repeats += 1
+                    interval = min(2.0 * interval, LOCKSTEP_REPEAT_MAX_S)
+                    repeat_at = time.monotonic() + interval
             for peer in waited:
                 self._lock_waits[peer] += 1
-            self._lock_wait_s += time.monotonic() - start
+            took = time.monotonic() - start
+            self._lock_wait_s += took
+            if answered:
+                self._answer_s += 0.05 * (took - self._answer_s)
 
     # -- the simulation thread -------------------------------------------------------------------
     def _simulate(self) -> None:
@@ -364,6 +404,11 @@ class MockVehicleNode(Node):
         # in a burst (a burst moves /clock ahead of frames still queued at the receivers).
         # On the wall clock, catch up on short delays to stay with it.
         max_lag = 2 * period if self._publish_clock else MAX_LAG_S
+        if self._publish_clock:
+            # the time starts once this end of the bus can hear: a peer answering the first
+            # /clock (the bridge's command frame of the slot) must reach an open socket
+            while not self.link.up and not self._stop.wait(0.01):
+                pass
         due = time.monotonic()
         while not self._stop.is_set():
             wall = time.monotonic()
@@ -381,6 +426,8 @@ class MockVehicleNode(Node):
                 if t_clock is not None:
                     due = max(due, time.monotonic() - period)  # waiting is not falling behind
             except Exception as exc:  # a bug must show, not silently freeze the car
+                if self._stop.is_set() or not self.context.ok():
+                    return                    # shutting down (SIGINT ends the context first)
                 self.get_logger().error(f"simulation step failed: {exc!r}")
                 raise
 
@@ -464,6 +511,7 @@ class MockVehicleNode(Node):
                        publish_clock=self._publish_clock, lockstep=self._lockstep,
                        lockstep_expecting=",".join(sorted(self._expected)),
                        lockstep_wait_s=self._lock_wait_s,
+                       lockstep_answer_s=self._answer_s, clock_repeats=self._clock_repeats,
                        **{f"lockstep_{k}": v for k, v in self._peers.items()},
                        **{f"lockstep_waits_{k}": v for k, v in self._lock_waits.items()},
                        **{f"lockstep_timeouts_{k}": v for k, v in self._lock_timeouts.items()},

@@ -30,11 +30,13 @@ How a drive is arranged (as test/test_can_nodes.py arranges can_bridge and mock_
   joining DDS stalled the nodes already running for 50-300 ms (the mock's model loop, the
   bridge's 50 ms feedback timeout: a disengagement), measured here. So mock_vehicle,
   controller, planner and preference start at once; the planner has no route_file and waits
-  for /planning/reference_path. ``settle_s`` after they are up the bridge starts (so its
-  auto_engage meets a settled command stream; the controller holds the brake meanwhile; on
-  simulated time the simulation stands until the controller is up: mock_vehicle
-  lockstep_expect). Once it has engaged, the car stands for ``calibration_s`` (the estimator
-  learns its IMU biases at standstill, as control/sim.py's start_delay); then the recorder publishes the route's
+  for /planning/reference_path. On the wall clock, ``settle_s`` after they are up the bridge
+  starts (so its auto_engage meets a settled command stream; the controller holds the brake
+  meanwhile). On simulated time the bridge starts with them, and the simulated time creeps
+  (0.1 x real time) until the bridge and the controller are up (mock_vehicle lockstep_expect:
+  the lockstep is robust to their start order, docs/nodes.md#mock_vehicle). Once it has
+  engaged, the car stands for ``calibration_s`` (the estimator learns its IMU biases at
+  standstill, as control/sim.py's start_delay); then the recorder publishes the route's
   points on /planning/reference_path (latched, its publisher made at the start), the planner
   plans from where the car stands, the controller drives. (A route with a speed limit below
   the planner's cap cannot go by a Path, which has none: then the planner gets route_file and
@@ -79,6 +81,17 @@ lenient of both (OPM.lenient) until the new plan's last sample outside the new O
 by speed_scale, or the new plan's arrival if later) plus TRANSITION_MARGIN_S, the new one
 after; ``opm_segments`` gives the figures of each.
 
+A lane change (``lane_change`` at a time, ``lane_change_at_s`` at an arc length of the route):
+the lane_change node runs too (started with the others; route_file the route, its lanes of
+config/params.yaml) and is the source of /planning/reference_path (the planner has no
+route_file; the preference node starts last, its OPM the trigger); at the request the recorder
+calls its ~/change_left or ~/change_right (std_srvs/Trigger), as a passenger's button would.
+The lateral error is then measured from the trajectory in force at each sample (the newest
+whose stamp is not after it), the arc length and the end from the last one; ``lane_change``
+in the result has the answer, the manoeuvre's span (route arc length), the car's final offset
+from the route, and the true |a_y|, |j_y| (the change over each 0.1 s sample interval, as
+``jerk_compliance_pct``) and lateral error over the manoeuvre.
+
 Robustness options: ``imu_noise`` (m/s^2, the IMU accelerometer's white noise instead of
 vehicle.yaml's; the controller's estimator is told, as in control/sim.py), ``mass_factor``
 (the true car's mass and yaw inertia times this; the controller and the bridge keep the
@@ -95,6 +108,7 @@ import json
 import math
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -174,12 +188,18 @@ def _autogroup_nice(pid: int, nice: int) -> int | None:
 
 class _Proc:
     def __init__(self, name: str, args: list[str], env: dict, log_dir: Path,
-                 priority: int | None = None):
+                 priority: int | None = None, launcher: "_Launcher | None" = None):
+        """args: the command; with a launcher, the node's own arguments (--ros-args ...)."""
         self.name = name
         self.log_path = log_dir / f"{name}.log"
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=env,
-                                     cwd=str(log_dir), start_new_session=True)
+        self._log = None
+        if launcher is not None:
+            self.proc = launcher.fork(name, args, self.log_path, log_dir,
+                                      PRIORITY if priority is not None else 0)
+        else:
+            self._log = open(self.log_path, "wb")
+            self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT,
+                                         env=env, cwd=str(log_dir), start_new_session=True)
         self.autogroup_nice: int | None = None
         if priority is not None:
             self.autogroup_nice = _autogroup_nice(self.proc.pid, priority)
@@ -211,7 +231,8 @@ class _Proc:
             self.proc.wait(5)
         except subprocess.TimeoutExpired:
             pass
-        self._log.close()
+        if self._log is not None:
+            self._log.close()
 
 
 def _stop_all(procs: Sequence[_Proc], grace_s: float = 8.0) -> None:
@@ -227,6 +248,176 @@ def _stop_all(procs: Sequence[_Proc], grace_s: float = 8.0) -> None:
             pass
     for p in procs:
         p.kill()
+
+
+# -- the launcher: the nodes forked from one process that has imported them all ------------------
+#: The launcher's program (python -c _LAUNCHER NODES [MODULE...]). It imports
+#: opm_control.nodes.<node> for each of the comma-separated NODES, and the MODULEs, then for
+#: each JSON line on stdin ({"node", "args", "log", "cwd", "nice"}) forks a child that starts a
+#: session of its own, sends its output to log, lowers its nice value by nice and runs the
+#: node's main() with args; answers each with {"pid": ...} once the child has its session, and
+#: reports each child's end with {"exit": pid, "code": ...} (JSON lines on stdout).
+_LAUNCHER = r"""
+import importlib, json, os, signal, sys
+def say(obj):
+    os.write(1, (json.dumps(obj) + "\n").encode())
+def reap(*_):
+    while True:
+        try:
+            pid, status = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            return
+        say({"exit": pid, "code": os.waitstatus_to_exitcode(status)})
+nodes = {n: importlib.import_module("opm_control.nodes." + n) for n in sys.argv[1].split(",")}
+for extra in sys.argv[2:]:
+    importlib.import_module(extra)
+signal.signal(signal.SIGCHLD, reap)
+say({"ready": sorted(nodes)})
+for line in sys.stdin:
+    req = json.loads(line)
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+            os.close(r)
+            os.setsid()
+            with open("/proc/self/comm", "w") as comm:    # ps and top name the node
+                comm.write(req["node"][:15])
+            fd = os.open(req["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            os.dup2(fd, 1)
+            os.dup2(fd, 2)
+            os.close(fd)
+            fd = os.open(os.devnull, os.O_RDONLY)
+            os.dup2(fd, 0)
+            os.close(fd)
+            os.chdir(req["cwd"])
+            if req["nice"]:
+                try:
+                    os.nice(req["nice"])
+                except OSError:
+                    pass
+            os.write(w, b"x")
+            os.close(w)
+            sys.stdin = open(0, closefd=False)
+            sys.stdout = open(1, "w", buffering=1, closefd=False)
+            sys.stderr = open(2, "w", buffering=1, closefd=False)
+            sys.argv = ["opm_control.nodes." + req["node"], *req["args"]]
+            code = nodes[req["node"]].main()
+        except SystemExit as exc:
+            code = exc.code
+        except BaseException:
+            import traceback
+            traceback.print_exc()
+        finally:
+            try:
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(code if isinstance(code, int) else 1)
+    os.close(w)
+    os.read(r, 1)
+    os.close(r)
+    say({"pid": pid})
+"""
+
+
+class _Forked:
+    """A node forked by the launcher, as much of subprocess.Popen as _Proc uses."""
+
+    def __init__(self, launcher: "_Launcher", pid: int):
+        self._launcher, self.pid, self.returncode = launcher, pid, None
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            code = self._launcher.exits.get(self.pid)
+            if code is not None:
+                self.returncode = code
+            elif not os.path.exists(f"/proc/{self.pid}"):
+                time.sleep(0.05)                     # its exit report may be on its way
+                self.returncode = self._launcher.exits.get(self.pid, -1)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
+            time.sleep(0.02)
+        return self.returncode
+
+
+class _Launcher:
+    """One process that imports every node's module, then forks the nodes from it
+    (run_drive preload): each node is still a process of its own, but the imports, which
+    dominate a node's start-up in the emulated vcan0 VM (about 35 times the host's CPU time
+    for rclpy, numpy, scipy, casadi, cantools and opm_control, in each of the processes), are
+    done once."""
+
+    def __init__(self, nodes: Sequence[str], env: dict, work: Path, exec_prefix: list[str],
+                 modules: Sequence[str] = ("casadi",)):
+        self.log_path = work / "launcher.log"
+        self._err = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(
+            exec_prefix + [sys.executable, "-c", _LAUNCHER, ",".join(nodes), *modules],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._err, env=env,
+            cwd=str(work), start_new_session=True, text=True)
+        self.exits: dict[int, int] = {}
+        self._answers: queue.Queue = queue.Queue()
+        self._lock = threading.Lock()
+        threading.Thread(target=self._read, name="launcher", daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if "exit" in msg:
+                self.exits[int(msg["exit"])] = int(msg["code"])
+            else:
+                self._answers.put(msg)
+        self._answers.put(None)                    # the launcher is gone
+
+    def _answer(self, timeout: float, what: str) -> dict:
+        try:
+            msg = self._answers.get(timeout=timeout)
+        except queue.Empty:
+            msg = None
+        if msg is None:
+            raise DriveError(f"the node launcher {what}:\n{self.tail()}")
+        return msg
+
+    def wait_ready(self, timeout: float) -> None:
+        self._answer(timeout, f"did not import the nodes within {timeout:.0f} s")
+
+    def fork(self, node: str, args: list[str], log: Path, cwd: Path, nice: int) -> _Forked:
+        with self._lock:
+            self.proc.stdin.write(json.dumps({"node": node, "args": args, "log": str(log),
+                                              "cwd": str(cwd), "nice": nice}) + "\n")
+            self.proc.stdin.flush()
+            return _Forked(self, int(self._answer(60.0, f"did not start {node}")["pid"]))
+
+    def tail(self, n: int = 2500) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")[-n:]
+        except OSError:
+            return ""
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(5)
+        self._err.close()
 
 
 class _HostNetwork:
@@ -286,6 +477,9 @@ class _Recorder:
             self.node = rclpy.create_node(f"opm_closed_loop_{os.getpid()}", context=self.ctx)
             self.executor = SingleThreadedExecutor(context=self.ctx)
             self.executor.add_node(self.node)
+            # wakes the executor for a call (run) or the end (close): no polling, which in
+            # the emulated vcan0 VM cost this process a third of a CPU
+            self._wake = self.node.create_guard_condition(lambda: None)
             self._subscribe()
         except BaseException as exc:
             self._error = exc
@@ -300,7 +494,7 @@ class _Recorder:
                         done.set_result(fn())
                     except BaseException as exc:  # handed to the caller
                         done.set_exception(exc)
-                self.executor.spin_once(timeout_sec=0.02)
+                self.executor.spin_once(timeout_sec=0.5)
         finally:
             self.node.destroy_node()
             self.executor.shutdown()
@@ -376,6 +570,10 @@ class _Recorder:
         from rcl_interfaces.srv import SetParametersAtomically
         self._pref = n.create_client(
             SetParametersAtomically, f"/{topics.PREFERENCE_NODE}/set_parameters_atomically")
+        from std_srvs.srv import Trigger
+        self._lane = {d: n.create_client(Trigger, f"/{topics.LANE_CHANGE_NODE}/{name[2:]}")
+                      for d, name in (("left", topics.CHANGE_LEFT),
+                                      ("right", topics.CHANGE_RIGHT))}
 
     def sim_now(self) -> float:
         """The newest ground-truth stamp, s (simulated time under sim time; 0 before any)."""
@@ -403,10 +601,27 @@ class _Recorder:
         res = future.result().result
         return bool(res.successful), str(res.reason)
 
+    def change_lane(self, direction: str, timeout: float = 30.0) -> tuple[bool, str]:
+        """A lane change request to the lane_change node (~/change_left or ~/change_right,
+        std_srvs/Trigger): (accepted, its message)."""
+        from std_srvs.srv import Trigger
+        client = self._lane[direction]
+        if not self.run(lambda: client.service_is_ready()):
+            raise DriveError(f"the lane change service is not available ({client.srv_name})")
+        future = self.run(lambda: client.call_async(Trigger.Request()))
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise DriveError(f"no answer to the lane change request within {timeout:g} s")
+            time.sleep(0.01)
+        res = future.result()
+        return bool(res.success), str(res.message)
+
     def run(self, fn, timeout: float = 15.0):
         """fn() in the recorder's thread (its sockets belong to the namespace)."""
         done: Future = Future()
         self._calls.put((fn, done))
+        self._wake.trigger()
         return done.result(timeout)
 
     def publish_route(self, x: np.ndarray, y: np.ndarray) -> None:
@@ -422,6 +637,9 @@ class _Recorder:
 
     def close(self) -> None:
         self._running = False
+        wake = getattr(self, "_wake", None)
+        if wake is not None:
+            wake.trigger()
         self._thread.join(timeout=15)
 
 
@@ -573,7 +791,8 @@ def _transition_end(change: dict, speed_scale: float) -> float:
 
 
 def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
-             change: dict | None = None, speed_scale: float = 1.0) -> dict:
+             change: dict | None = None, speed_scale: float = 1.0,
+             in_force: Sequence[tuple[float, dict]] | None = None) -> dict:
     from ..control.reference import Reference
     dt = 1.0 / SAMPLE_HZ
     truth = sorted(rec.truth)
@@ -603,6 +822,16 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
         p = geo.project(float(x[i]), float(y[i]), hint, window=40)
         hint = p.index
         s[i], e_y[i] = p.s, p.e_y
+    if in_force:
+        # a lane change: the lateral error from the trajectory in force at each sample (the
+        # newest whose stamp is not after the sample's), arc length and end on the last one
+        geo = Reference.from_arrays(**in_force[-1][1])
+        s, _ = _project_all(geo, x, y)
+        k_of = np.clip(np.searchsorted(np.array([st for st, _ in in_force]), stamp,
+                                       side="right") - 1, 0, len(in_force) - 1)
+        for k in np.unique(k_of):
+            sel = np.nonzero(k_of == k)[0]
+            e_y[sel] = _project_all(Reference.from_arrays(**in_force[k][1]), x[sel], y[sel])[1]
     after = stamp >= t_plan - 0.5
     moving = np.nonzero(after & (speed > DEPART_SPEED))[0]
     out: dict = {"samples_recorded": int(len(x)), "sample_gaps": int(np.sum(gaps))}
@@ -718,6 +947,65 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
     return out
 
 
+def _project_all(geo, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length and lateral error of each point (x, y) on a control.reference.Reference."""
+    s, e_y = np.empty(len(x)), np.empty(len(x))
+    hint = None
+    for i in range(len(x)):
+        p = geo.project(float(x[i]), float(y[i]), hint, window=40)
+        hint = p.index
+        s[i], e_y[i] = p.s, p.e_y
+    return s, e_y
+
+
+#: The span in the lane_change node's answer: "... to lane 1: 75.0 m from s=120.3 m to
+#: s=195.3 m of the route ..."
+_SPAN = re.compile(r"to lane (-?\d+): ([0-9.]+) m from s=([0-9.]+) m to s=([0-9.]+) m")
+
+
+def _lane_change_metrics(series: dict, route_path: Path, opm: OPM, lc: dict) -> dict:
+    """The lane change's figures (module doc) from the samples of _metrics."""
+    from ..planning.lane_change import locate
+    from ..planning.route import Route
+    out: dict = {"direction": lc["direction"], "accepted": lc["accepted"],
+                 "message": lc["message"], "requested_s": lc.get("requested_s"),
+                 "new_plan": lc.get("cols") is not None,
+                 "new_plan_after_s": lc.get("new_plan_after_s")}
+    span = _SPAN.search(lc["message"]) if lc["accepted"] else None
+    if span is None:
+        return out
+    lane, length, s0, s1 = int(span.group(1)), *(float(g) for g in span.groups()[1:])
+    out.update(lane_to=lane, length_m=length, s_start=s0, s_end=s1)
+    route = Route.from_csv(route_path, closed=False)
+    i0, i1 = int(series["i0"]), int(series["i1"])
+    x, y = series["x"], series["y"]
+    s_route = np.full(len(x), math.nan)
+    offset = np.full(len(x), math.nan)
+    hint = None
+    for i in range(i0, i1 + 1):
+        c = locate(route, float(x[i]), float(y[i]), 0.0, 0.0, hint_s=hint)
+        hint = c.s
+        s_route[i], offset[i] = c.s, c.offset
+    during = np.nonzero((s_route >= s0) & (s_route <= s1))[0]
+    out["final_offset_m"] = float(offset[i1])
+    if len(during) == 0:
+        return out
+    a_y, j_y, e_y = series["a_y"][during], series["j_y"][during], series["e_y"][during]
+    out.update({
+        "samples": int(len(during)),
+        "max_abs_a_y": float(np.nanmax(np.abs(a_y))),
+        "max_abs_j_y": float(np.nanmax(np.abs(j_y))),
+        "max_abs_j_y_instant": float(np.nanmax(np.abs(series["j_y_inst"][during]))),
+        "a_y_inside_pct": 100.0 * float(np.mean(np.abs(a_y) <= opm.a_y_max)),
+        "j_y_inside_pct": 100.0 * float(np.mean(np.abs(j_y[np.isfinite(j_y)])
+                                                <= opm.j_y_max)),
+        "lateral_error_max_m": float(np.max(np.abs(e_y))),
+        "speed_min_mps": float(np.min(series["speed"][during])),
+        "speed_max_mps": float(np.max(series["speed"][during])),
+    })
+    return out
+
+
 def _lockstep_timeouts(sim_status: Mapping[str, str]) -> dict[str, int]:
     """mock_vehicle's count of lockstep waits that timed out, per peer."""
     return {k[len("lockstep_timeouts_"):]: int(v) for k, v in sim_status.items()
@@ -733,7 +1021,11 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
               real_time_factor: float = DEFAULT_REAL_TIME_FACTOR,
               bus: Mapping[str, str] | None = None, netns: bool = True,
               preference_change: tuple[float, str] | None = None,
+              lane_change: tuple[float, str] | None = None,
+              lane_change_at_s: tuple[float, str] | None = None,
               lockstep_timeout_s: float = 1.0,
+              preload: bool = False, priority: bool = True,
+              node_params: Mapping[str, Mapping[str, object]] | None = None,
               log: Callable[[str], None] | None = None) -> dict:
     """Drive route_file under opm (a preset name, an OPM, five values in FIELDS order or a
     mapping of them) with every node a separate process; return the metrics (module doc).
@@ -745,7 +1037,17 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     loopback); netns False runs the nodes in this process's network (the vcan0 VM).
     preference_change: (seconds of simulated time after the plan, preset name): the
     passenger's request to the preference node during the drive.
+    lane_change: (seconds of simulated time after the plan, 'left' or 'right'), or
+    lane_change_at_s: (arc length of the route, m, the car's position; direction): a lane
+    change request to the lane_change node, which then runs too (module doc).
     lockstep_timeout_s: wall-clock seconds mock_vehicle waits for a peer (longer in the VM).
+    preload: the nodes are forked from one process that has imported them all (_Launcher: in
+    the emulated vcan0 VM the imports are most of a node's start-up), not started one by one.
+    priority: mock_vehicle, can_bridge and controller at nice -10 (REAL_TIME); False: all
+    alike (in the VM, where nothing else runs and the lockstep makes slowness harmless, their
+    priority starved the planner's start-up and solves).
+    node_params: more ROS parameters by node name, over run_drive's own (e.g. the planner's
+    prebuild_nlps false in the VM).
     timeout_s: wall-clock seconds the drive may take from the plan's arrival to rest.
     extra_delay: s of actuator dead time in the mock (the controller is not told).
     Raises Unavailable (no network namespace here), DriveError (the stack did not come up: no engagement, no plan, a
@@ -775,7 +1077,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         mock_params.update(publish_clock="true", lockstep="true",
                            real_time_factor=float(real_time_factor),
                            lockstep_timeout_s=float(lockstep_timeout_s),
-                           lockstep_expect="controller")
+                           lockstep_expect="can_bridge,controller")
     ctl_params: dict = dict(clock_params, diagnostics_period=0.2)
     if imu_noise is not None or (mass_factor is not None and mass_factor != 1.0):
         def vehicle_edits(doc):
@@ -795,15 +1097,26 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     bridge_params = dict(bus, **clock_params, auto_engage="true", diagnostics_period=0.5,
                          initial_preset=preset_name if preset_name != "custom" else "road_test")
     route_x, route_y, by_path = _route_points(route)
+    lane_request = lane_change or lane_change_at_s
+    if lane_change is not None and lane_change_at_s is not None:
+        raise ValueError("lane_change and lane_change_at_s: one of them")
+    if lane_request is not None:
+        if lane_request[1] not in ("left", "right"):
+            raise ValueError(f"lane change direction: 'left' or 'right', got "
+                             f"{lane_request[1]!r}")
+        if not by_path:
+            raise Unsupported("a lane change needs a route without speed limits below the "
+                              "planner's cap (the path goes by /planning/reference_path)")
+        by_path = False     # the lane_change node publishes the path; the OPM triggers the plan
     planner_params = dict(clock_params, route_file="" if by_path else str(route),
                           closed="false", end="stop", diagnostics_period=0.5)
+    if lane_request is not None:
+        planner_params["route_file"] = ""
+    lane_params = dict(clock_params, route_file=str(route), diagnostics_period=0.5)
     pref_params: dict = dict(clock_params, preset=preset_name, restore_last="false",
                              state_file=str(work / "preference.yaml"))
     if preset_name == "custom":
         pref_params.update(the_opm.as_dict())
-    from ..control.config import ControllerConfig
-    speed_scale = ControllerConfig.load(_config("controller.yaml")).speed_scale
-
     result: dict = {"name": name or f"{route.stem}-{preset_name}", "route": route.name,
                     "opm": the_opm.as_dict(), "preset": preset_name,
                     "imu_noise": imu_noise, "mass_factor": mass_factor,
@@ -816,13 +1129,19 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     result["netns"] = ns.name
     procs: list[_Proc] = []
     rec: _Recorder | None = None
+    launcher: _Launcher | None = None
 
     def start(node: str, params: dict) -> _Proc:
-        args = ns.exec_prefix + (NICE if node in REAL_TIME else []) + [
-            sys.executable, "-m", f"opm_control.nodes.{node}", "--ros-args"]
-        for k, v in params.items():
-            args += ["-p", f"{k}:={v if v != '' else repr('')}"]   # YAML '': empty string
-        p = _Proc(node, args, env, work, PRIORITY if node in REAL_TIME else None)
+        ros_args = ["--ros-args"]
+        for k, v in {**params, **(node_params or {}).get(node, {})}.items():
+            ros_args += ["-p", f"{k}:={v if v != '' else repr('')}"]   # YAML '': empty string
+        rt = priority and node in REAL_TIME
+        if launcher is not None:
+            p = _Proc(node, ros_args, env, work, PRIORITY if rt else None, launcher=launcher)
+        else:
+            args = ns.exec_prefix + (NICE if rt else []) + [
+                sys.executable, "-m", f"opm_control.nodes.{node}", *ros_args]
+            p = _Proc(node, args, env, work, PRIORITY if rt else None)
         procs.append(p)
         return p
 
@@ -857,10 +1176,24 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         return lambda: what in rec.status("planner: velocity profile").get("_message", "")
 
     try:
+        if preload:
+            launcher = _Launcher(["mock_vehicle", "controller", "can_bridge", "planner",
+                                  "preference"]
+                                 + (["lane_change"] if lane_request is not None else []),
+                                 env, work, ns.exec_prefix)
         rec = _Recorder(ns, domain_id)
+        if launcher is not None:
+            launcher.wait_ready(start_timeout_s)
+            say(f"[{result['name']}] the launcher has imported the nodes")
         start("mock_vehicle", mock_params)
         start("controller", ctl_params)
+        if sim_time:
+            # on simulated time with the others: the simulated time creeps until the bridge
+            # and the controller are up (mock_vehicle lockstep_expect), whatever their order
+            start("can_bridge", bridge_params)
         start("planner", planner_params)
+        if lane_request is not None:
+            start("lane_change", lane_params)
         if by_path:
             start("preference", pref_params)
         say(f"[{result['name']}] nodes starting in {ns.name} ({result['time_base']}, "
@@ -870,12 +1203,15 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             "mock_vehicle and controller to come up")
         wait(planner_says("waiting for a route" if by_path else "waiting for the OPM"),
              start_timeout_s, "the planner to come up" + (" with the OPM" if by_path else ""))
-        # the bridge last: its auto_engage then meets a settled command stream (a controller
-        # still starting up has gaps of 100-300 ms: the bridge's command_stale, latched).
-        # (Started with the others on simulated time, it was at times never heard by the
-        # lockstep: not understood yet.)
-        pause(settle_s, "the stack to settle")
-        start("can_bridge", bridge_params)
+        if lane_request is not None:
+            wait(lambda: bool(rec.status(f"{topics.LANE_CHANGE_NODE}: lanes")),
+                 start_timeout_s, "the lane_change node to come up")
+        if not sim_time:
+            # on the wall clock the bridge last: its auto_engage then meets a settled command
+            # stream (a controller still starting up has gaps of 100-300 ms: the bridge's
+            # command_stale, latched)
+            pause(settle_s, "the stack to settle")
+            start("can_bridge", bridge_params)
         wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
              start_timeout_s, "the bridge to engage (auto_engage)")
         result["startup_s"] = round(time.monotonic() - t_begin, 1)
@@ -897,6 +1233,11 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         rest_since = None
         tracked = False         # the controller has reported tracking since the plan came
         change: dict | None = None
+        lane: dict | None = None
+        lane_route = None
+        if lane_change_at_s is not None:
+            from ..planning.route import Route
+            lane_route = Route.from_csv(route, closed=False)
         deadline = t_traj + timeout_s
         while time.monotonic() < deadline:
             dead = [p.name for p in procs if not p.alive()]
@@ -915,6 +1256,25 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                           "plans_before": n_plans, "cols": None}
                 say(f"[{result['name']}] passenger chose {preference_change[1]} at "
                     f"{now() - t0:.1f} s")
+            if lane_request is not None and lane is None and rec.truth:
+                if lane_change is not None:
+                    due = now() - t0 >= lane_change[0]
+                else:
+                    from ..planning.lane_change import locate
+                    due = locate(lane_route, rec.truth[-1][1], rec.truth[-1][2], 0.0,
+                                 0.0).s >= lane_change_at_s[0]
+                if due:
+                    n_plans = len(rec.trajectories)
+                    t_req = rec.sim_now() if sim_time else time.time()
+                    ok, message = rec.change_lane(lane_request[1])
+                    lane = {"t": t_req, "direction": lane_request[1], "accepted": ok,
+                            "message": message, "plans_before": n_plans, "cols": None}
+                    say(f"[{result['name']}] lane change {lane_request[1]} requested at "
+                        f"{now() - t0:.1f} s: {'accepted' if ok else 'refused'}: {message}")
+            if lane is not None and lane["accepted"] and lane["cols"] is None \
+                    and len(rec.trajectories) > lane["plans_before"]:
+                _, lane["stamp"], lane["cols"] = rec.trajectories[lane["plans_before"]]
+                lane["arrival"] = rec.sim_now() if sim_time else time.time()
             if change is not None and change["cols"] is None \
                     and len(rec.trajectories) > change["plans_before"]:
                 _, change["stamp"], change["cols"] = rec.trajectories[change["plans_before"]]
@@ -960,6 +1320,9 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         if sim_time:
             result["real_time_factor_measured"] = sim.get("measured_real_time_factor")
             result["lockstep_timeouts"] = _lockstep_timeouts(sim)
+            result["lockstep"] = {k: v for k, v in sim.items() if k in (
+                "t", "steps", "clock_repeats", "lockstep_wait_s", "lockstep_answer_s")
+                or k.startswith("lockstep_waits_")}
             # (a peer silent at its start-up, as the bridge joining DDS, is no harm)
             result["lockstep_timeouts_driving"] = {
                 k: v - lockstep_before.get(k, 0) for k, v in result["lockstep_timeouts"].items()}
@@ -978,9 +1341,28 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                 "new_plan": change["cols"] is not None,
                 "new_plan_after_s": (change["arrival"] - change["t"]
                                      if change["cols"] is not None else None)}
-        metrics = _metrics(rec, the_opm, cols, t_plan, change, speed_scale)
+        # the nodes are done: stopped before the metrics, which then have the CPU (in the
+        # vcan0 VM the metrics' imports and projections took a minute beside them)
+        _stop_all(procs)
+        in_force = ([(st, c) for _, st, c in rec.trajectories] if lane_request is not None
+                    else None)
+        # (imported after the drive: the controller core imports scipy.stats and filterpy,
+        # half a minute of start-up in the vcan0 VM)
+        from ..control.config import ControllerConfig
+        speed_scale = ControllerConfig.load(_config("controller.yaml")).speed_scale
+        metrics = _metrics(rec, the_opm, cols, t_plan, change, speed_scale, in_force=in_force)
         series = metrics.pop("_series", None)
         result.update(metrics)
+        if lane is not None:
+            lane["requested_s"] = lane["t"] - t_plan
+            lane["new_plan_after_s"] = (lane["arrival"] - lane["t"]
+                                        if lane["cols"] is not None else None)
+            result["lane_change"] = (_lane_change_metrics(series, route, the_opm, lane)
+                                     if series is not None else
+                                     {k: lane[k] for k in ("direction", "accepted", "message")})
+        elif lane_request is not None:
+            result["lane_change"] = {"direction": lane_request[1], "accepted": False,
+                                     "message": "not requested: the drive ended first"}
         if result.get("reached_end") and outcome != "rest_at_end" \
                 and not outcome.startswith("at rest"):
             result["reached_end"] = False
@@ -989,6 +1371,8 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                                 **{f"plan_{k}": v for k, v in cols.items()})
     finally:
         _stop_all(procs)
+        if launcher is not None:
+            launcher.close()
         if rec is not None:
             rec.close()
         ns.remove()

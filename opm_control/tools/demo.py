@@ -24,6 +24,7 @@ from pathlib import Path
 DRIVE_ROUTE = "urban_block.csv"
 DRIVE_OPMS = ("cautious", "aggressive")    # the preset at the start, the passenger's change
 CHANGE_AT_S = 30.0                         # s of simulated time after the plan
+LANE_CHANGE = (550.0, "left")              # m along the route where the passenger asks
 DRIVE_TIMEOUT_S = 900.0                    # s of wall-clock time for the drive
 
 
@@ -67,13 +68,16 @@ def _drive_stage(env: dict[str, str], out: Path) -> int:
 
     first, then = DRIVE_OPMS
     print(f"\n-- the drive: {DRIVE_ROUTE} under {first}; {CHANGE_AT_S:.0f} s in, the passenger "
-          f"asks for {then} --")
-    print("   preference, planner, controller, can_bridge and mock_vehicle, each a process, on "
+          f"asks for {then}; at {LANE_CHANGE[0]:.0f} m for a lane change to the "
+          f"{LANE_CHANGE[1]} --")
+    print("   preference, planner, lane_change, controller, can_bridge and mock_vehicle, each a "
+          "process, on "
           "the mock's simulated time (lockstep); CAN over udp_multicast in a network namespace "
           "of their own")
     try:
         res = run_drive(DRIVE_ROUTE, first, preference_change=(CHANGE_AT_S, then),
-                        timeout_s=DRIVE_TIMEOUT_S, work_dir=out / "drive",
+                        lane_change_at_s=LANE_CHANGE, timeout_s=DRIVE_TIMEOUT_S,
+                        work_dir=out / "drive",
                         name=f"urban-{first}-then-{then}", log=lambda m: print("  " + m))
     except Unavailable as exc:
         print(f"  the drive needs root and `ip netns` (an isolated network for DDS and CAN): "
@@ -87,6 +91,16 @@ def _drive_stage(env: dict[str, str], out: Path) -> int:
         print(f"  the drive did not end at the end of the route: {res.get('outcome')}")
         failures += 1
     f = (lambda v, k=1.0, fmt=".1f": "-" if v is None or v != v else format(k * v, fmt))
+    lc = res.get("lane_change", {})
+    if not (lc.get("accepted") and lc.get("new_plan")):
+        print(f"  the lane change did not happen: {lc.get('message', 'no answer')}")
+        failures += 1
+    else:
+        print(f"\n  lane change: {lc['message']}")
+        print(f"  during it: |a_y| max {f(lc.get('max_abs_a_y'), fmt='.2f')} m/s^2, |j_y| max "
+              f"{f(lc.get('max_abs_j_y'), fmt='.2f')} m/s^3, lateral error max "
+              f"{f(lc.get('lateral_error_max_m'), 100)} cm; the car ended "
+              f"{f(lc.get('final_offset_m'), fmt='.2f')} m left of the route (one lane: 3.5 m)")
     print(f"\n  planned {f(res.get('planned_time_s'))} s (cautious plan), driven "
           f"{f(res.get('travel_time_s'))} s; stopped {f(res.get('end_error_m'), fmt='.2f')} m "
           f"before the end")
@@ -105,8 +119,8 @@ def _drive_stage(env: dict[str, str], out: Path) -> int:
           f"{PAPER_INSIDE_PCT['aggressive']} % (aggressive) of the samples inside the OPM, "
           f"lateral error under {100 * PAPER_LATERAL_M:.0f} cm; jerk not measured")
     record = run_record(res, ("outcome", "time_base", "preset", "preference_change",
-                              "opm_segments", "end_error_m", "samples", "max_abs_j_x",
-                              "max_abs_j_y", "wall_s"))
+                              "lane_change", "opm_segments", "end_error_m", "samples",
+                              "max_abs_j_x", "max_abs_j_y", "wall_s"))
     (out / "report.json").write_text(json.dumps({"runs": [record]}, indent=1) + "\n")
     samples = out / "drive" / "samples.npz"
     if samples.is_file():
