@@ -28,6 +28,7 @@ Measurements (stop distance, peak deceleration, rates, jitter) are printed: run 
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -60,6 +61,32 @@ OPM = preset("aggressive")              # a_x_min -2.5, j_x_max 1.5: short stops
 ACCEL_MARGIN = Codec.from_config().config.safety.accel_margin_mps2
 BRIDGE = "can_bridge"
 MOCK = "mock_vehicle"
+#: The bridge's feedback deadline in these wall-clock tests, instead of can.yaml's 50 ms. Even
+#: at nice -10, a loaded 2-core machine delays a 100 Hz sender or the bridge's check by 60 ms
+#: now and then, and the bridge then disengages (correctly) in the middle of a test about
+#: something else. The deadline logic itself is unit-tested in test_can_safety.py at the real
+#: values, and here by total frame loss, which passes any deadline.
+WALL_CLOCK_FEEDBACK_TIMEOUT_S = 0.25
+
+
+@functools.cache
+def wall_clock_can_yaml() -> str:
+    """config/can.yaml with the bridge-side feedback deadlines at least
+    WALL_CLOCK_FEEDBACK_TIMEOUT_S; everything else (the vehicle side's command deadlines, the
+    safety limits) as configured."""
+    import tempfile
+    import yaml
+    from opm_control.can.config import CAN_CONFIG_FILE
+    from opm_control.paths import config_path
+    src = config_path(CAN_CONFIG_FILE)
+    doc = yaml.safe_load(src.read_text(encoding="utf-8"))
+    doc["dbc"] = str((src.resolve().parent / doc["dbc"]).resolve())
+    for name in doc["required_feedback"]:
+        msg = doc["messages"][name]
+        msg["timeout_s"] = max(float(msg["timeout_s"]), WALL_CLOCK_FEEDBACK_TIMEOUT_S)
+    out = Path(tempfile.mkdtemp(prefix="opm_can_yaml_")) / CAN_CONFIG_FILE
+    out.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+    return str(out)
 
 
 # -- the bus under test ---------------------------------------------------------------------------
@@ -367,6 +394,8 @@ class Rig:
         args = (self.setup.ns.exec_prefix if self.setup.ns is not None else []) + NICE + run + [
             f"opm_control.nodes.{node}", "--ros-args",
             "-p", f"interface:={self.setup.interface}", "-p", f"channel:={self.setup.channel}"]
+        if node == BRIDGE:
+            params.setdefault("can_yaml", wall_clock_can_yaml())
         for k, v in params.items():
             args += ["-p", f"{k}:={v}"]
         self.nodes[node] = self.procs.start(args, node)
