@@ -150,6 +150,11 @@ safety:
   # Acceleration requests (and the acceleration the pedals imply at the current speed)
   # must lie within [OPM a_x_min - margin, OPM a_x_max + margin].
   accel_margin_mps2: 0.3               # m/s^2
+  # A tighter OPM (a change while engaged) replaces the more lenient of the old and the new
+  # this long after it arrived; a looser one applies at once. At least the planner's replan
+  # lookahead (at most 4 s) plus its transition to the new limits (-2.5 -> -0.9 m/s^2 at
+  # 0.6 m/s^3: 2.7 s), so that the transition the plan drives is not clipped.
+  opm_change_hold_s: 10.0              # s
   # A controller command older than this is stale: controlled stop.
   command_timeout_s: 0.1               # s
   # Driver torque on the column above this is an override (besides the MDPS's own flag).

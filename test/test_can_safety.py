@@ -211,6 +211,48 @@ def test_changing_the_opm_changes_the_bounds():
         preset("cautious").a_x_max + CFG.accel_margin_mps2, abs=1e-6)
 
 
+def test_a_tighter_opm_while_engaged_takes_over_after_the_hold():
+    """The plan in force was made under the old OPM, and the planner's transition to the
+    new one starts from the car's state: the more lenient of the two, then the new one."""
+    s = engaged(preset("aggressive"))
+    brk = PMAP.pedals_for_accel(-2.4, 10.0)[1]          # the aggressive plan's braking
+    s.set_opm(preset("cautious"), DT)
+    assert s.opm == preset("aggressive") and s.opm_pending == preset("cautious")
+    hold = CFG.opm_change_hold_s
+    t = DT
+    while t < DT + hold - 2 * DT:
+        t += DT
+        out = s.step(cmd(t, brake=brk), fb(), t)
+        assert Violation.ACCEL_LIMIT not in out.violations, t
+    t = DT + hold + DT
+    out = s.step(cmd(t, brake=brk), fb(), t)
+    assert Violation.ACCEL_LIMIT in out.violations
+    assert s.opm == preset("cautious") and s.opm_pending is None
+    assert PMAP.accel_for_pedals(0.0, out.brake, 10.0) == pytest.approx(
+        preset("cautious").a_x_min - CFG.accel_margin_mps2, abs=1e-6)
+
+
+def test_a_looser_opm_applies_at_once_and_a_change_back_ends_the_hold():
+    s = engaged(preset("cautious"))
+    s.set_opm(preset("aggressive"), DT)
+    assert s.opm == preset("aggressive") and s.opm_pending is None
+    s.set_opm(preset("cautious"), 2 * DT)                  # and back, within the hold
+    assert s.opm == preset("aggressive") and s.opm_pending == preset("cautious")
+    s.set_opm(preset("aggressive"), 3 * DT)                # back again: nothing pending
+    assert s.opm == preset("aggressive") and s.opm_pending is None
+
+
+def test_disengaged_a_new_opm_applies_at_once_and_disengaging_ends_a_hold():
+    s = SafetyLayer(CFG, preset("aggressive"), PMAP)
+    s.set_opm(preset("cautious"), 0.0)
+    assert s.opm == preset("cautious") and s.opm_pending is None
+    s = engaged(preset("aggressive"))
+    s.set_opm(preset("cautious"), DT)
+    s.disengage(Reason.USER)
+    s.step(None, fb(), 2 * DT)
+    assert s.opm == preset("cautious") and s.opm_pending is None
+
+
 def test_holding_the_brake_at_standstill_is_not_limited():
     f = fb(speed=0.0)
     s = engaged(feedback=f)

@@ -32,14 +32,14 @@ def route():
 
 
 #: the multi-process stack as far as it matters here: no pedal positions from the car, some
-#: command latency, and can_bridge's safety layer (rule 4 with the newest OPM at once)
+#: command latency, and can_bridge's safety layer (rule 4: after a change, the lenient OPM for
+#: can.yaml's opm_change_hold_s, then the newest)
 STACK = (("stale_from", -1.0), ("stale_kinds", ("pedals",)), ("extra_delay", 0.03),
          ("safety_margin", 0.3))
 
 
-#: a safety layer that keeps to the lenient OPM too (the controller's own rule-4 mirror off):
-#: what the controller does with the change, without can_bridge's limits (docs: it applies
-#: the new OPM at once, which limits the braking in a tightening's transition)
+#: no rule 4 at all (the controller's own rule-4 mirror off): what the controller does with
+#: the change by itself, without can_bridge's limits
 LENIENT_LAYER = (("safety_accel_margin", 0.0),)
 
 
@@ -128,6 +128,32 @@ def test_opm_applies_at_once_at_rest_and_leniently_while_driving():
     assert ctl.opm == cautious and ctl.opm_pending is None
 
 
+def test_the_safety_layer_mirror_keeps_the_lenient_opm_for_the_layers_hold():
+    """Controller.safety_layer_opm mirrors can_bridge's rule 4 (can.yaml opm_change_hold_s):
+    after a change while driving, the lenient OPM from the first step after it for the hold
+    (less SAFETY_HOLD_SLACK_S), then the new one, whatever the plan's transition."""
+    from opm_control.can import load_can_config
+    from opm_control.control.controller import SAFETY_HOLD_SLACK_S
+    cautious, aggressive = preset("cautious"), preset("aggressive")
+    ctl = Controller(ControllerConfig.load(), VehicleParams.load())
+    hold = ctl.cfg.safety_opm_hold
+    assert hold == load_can_config().safety.opm_change_hold_s     # the two files agree
+    plan = VelocityPlanner(PlannerConfig()).plan(route(), aggressive)
+    ctl.set_opm(aggressive)
+    ctl.set_trajectory(plan)
+    est = StateEstimate(t=0.0, x=float(plan.x[0]), y=float(plan.y[0]),
+                        yaw=float(plan.heading[0]), standstill=True)
+    ctl.step(est, 0.0)
+    assert ctl.safety_layer_opm(0.0) == aggressive
+    ctl.set_opm(cautious)
+    lenient = aggressive.lenient(cautious)
+    ctl.step(est, 2.0)                                   # the change, as of this step
+    assert ctl.safety_layer_opm(2.0) == lenient
+    assert ctl.safety_layer_opm(2.0 + hold - SAFETY_HOLD_SLACK_S - 0.01) == lenient
+    assert ctl.safety_layer_opm(2.0 + hold - SAFETY_HOLD_SLACK_S) == cautious
+    assert ctl.opm == lenient                # the controller's own limits: still the plan's
+
+
 @pytest.mark.parametrize("t_req", [5.0, 8.0])
 def test_aggressive_to_cautious_keeps_to_the_opm_in_force_and_ends_cautious(t_req):
     """Tightening. Before, the cautious limits applied at once clipped the aggressive plan's
@@ -163,21 +189,23 @@ def test_cautious_to_aggressive():
     assert ctl.opm == new and ctl.opm_pending is None
 
 
-def test_a_tighter_opm_in_the_safety_layer_does_not_mislead_the_mass_estimate():
+@pytest.mark.parametrize("t_req", [5.0, 8.0])
+def test_a_tighter_opm_in_the_safety_layer_does_not_mislead_the_mass_estimate(t_req):
     """As in the multi-process stack: no pedal feedback, 30 ms command latency, and the
-    bridge's rule 4 at the new (cautious) OPM from the request on while the controller still
-    brakes through the aggressive transition. The controller keeps its commands inside that
-    rule: clipped behind its back, the brake the pedal model assumed was not applied, theta
-    went to 0.70 (the range's end), and the over-driven car left cautious in 13 % of the
-    samples after the transition, jerk 81 % (measured the same in the multi-process drive:
-    87.9 / 81.8 %)."""
+    bridge's rule 4, which keeps the lenient OPM for its hold (can.yaml opm_change_hold_s)
+    and then the new (cautious) one, while the controller may still brake through the
+    aggressive transition. The controller keeps its commands inside that rule: clipped
+    behind its back, the brake the pedal model assumed was not applied, theta went to 0.70
+    (the range's end), and the over-driven car left cautious in 13 % of the samples after
+    the transition, jerk 81 % (measured the same in the multi-process drive: 87.9 / 81.8 %).
+    With the rule at the new OPM at once (no hold) the transition's jerk was 97.0 / 88.9 %
+    (request at 5 / 8 s) and the new segment's 99.2 / 95.5 %; with the hold 97.7 / 100 and
+    99.2 / 98.5 %."""
     old, new = preset("aggressive"), preset("cautious")
-    res, ctl, info = drive("aggressive", "cautious", 5.0, STACK, config=())
+    res, ctl, info = drive("aggressive", "cautious", t_req, STACK, config=())
     assert res.stop_reason == "trajectory_end"
     assert abs(ctl._theta - 1.0) < 0.03
     assert all(abs(d["accel_gain"] - 1.0) < 0.05 for d in res.debug if "accel_gain" in d)
     segs = segments(res, info, old, new)
-    assert segs[2]["accel_pct"] >= 99.0 and segs[2]["jerk_pct"] >= 97.0, segs
-    # (the transition itself: the bridge holds the braking at cautious + 0.3 m/s^2, so the
-    # car enters the turn faster than the plan; can_bridge has to keep the lenient OPM too)
-    assert segs[1]["jerk_pct"] >= 90.0, segs
+    assert segs[2]["accel_pct"] >= 99.0 and segs[2]["jerk_pct"] >= 98.0, segs
+    assert segs[1]["accel_pct"] >= 99.0 and segs[1]["jerk_pct"] >= 97.0, segs

@@ -18,7 +18,10 @@ Rules:
  3. Throttle and brake never both requested: brake wins, throttle is zeroed.
  4. Acceleration request, and the acceleration the pedals imply at the current speed (via the
     vehicle's pedal map), within [a_x_min - margin, a_x_max + margin] of the active OPM. The
-    offending pedal is reduced, never the other one raised.
+    offending pedal is reduced, never the other one raised. A change of OPM while engaged
+    takes effect at once where it loosens and opm_change_hold_s later where it tightens
+    (the more lenient of the two in between): the plan in force was made under the old
+    OPM, and the planner's transition to the new one starts from the car's state.
  5. No actuation unless engaged.
  6. Stale or missing command (> command_timeout) -> STOPPING.
  7. Driver override (column torque or MDPS flag, brake pedal, accelerator pedal), MDPS fault,
@@ -169,11 +172,27 @@ class SafetyLayer:
         self._last_t: float | None = None
         self._stop_t0 = 0.0
         self._stop_a0 = 0.0
+        self.opm_pending: OPM | None = None         # a tighter OPM, in force from _opm_due
+        self._opm_due = 0.0
 
     # -- configuration ---------------------------------------------------------------------------
-    def set_opm(self, opm: OPM) -> None:
+    def set_opm(self, opm: OPM, now: float | None = None) -> None:
+        """The OPM of rule 4 (rule 4's note). Disengaged, or with ``now`` None: at once.
+        Engaged or stopping: the more lenient of the OPM in force and ``opm`` now, and
+        ``opm`` itself opm_change_hold_s after ``now`` (a later change restarts the hold)."""
         opm.validate()
-        self.opm = opm
+        if now is None or self.state is SafetyState.DISENGAGED:
+            self.opm, self.opm_pending = opm, None
+            return
+        lenient = self.opm.lenient(opm)
+        self.opm = lenient
+        self.opm_pending = None if lenient == opm else opm
+        self._opm_due = now + self.cfg.opm_change_hold_s
+
+    def _opm_hold_over(self, now: float) -> None:
+        if self.opm_pending is not None and (now >= self._opm_due
+                                             or self.state is SafetyState.DISENGAGED):
+            self.opm, self.opm_pending = self.opm_pending, None
 
     @property
     def accel_bounds(self) -> tuple[float, float]:
@@ -258,6 +277,7 @@ class SafetyLayer:
             reason = self.fault_reason(fb)
             if reason is not Reason.NONE:
                 self.disengage(reason)
+        self._opm_hold_over(now)
         if self.state is SafetyState.ENGAGED and self._stale(now):
             self.state = SafetyState.STOPPING
             self.reason = Reason.COMMAND_STALE

@@ -40,6 +40,7 @@ class ControllerConfig:
                                           # before a changed OPM replaces the lenient one
     safety_accel_margin: float = 0.3      # m/s^2: can.yaml's accel_margin_mps2 (rule 4)
     safety_standstill_speed: float = 0.1  # m/s: can.yaml's standstill_speed_mps
+    safety_opm_hold: float = 10.0         # s: can.yaml's opm_change_hold_s
     lateral: LateralConfig = field(default_factory=LateralConfig)
     longitudinal: LongitudinalConfig = field(default_factory=LongitudinalConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
@@ -185,6 +186,7 @@ class ControllerConfig:
                                      nonneg=True),
             safety_standstill_speed=_num(top, "safety_standstill_speed_mps", "controller",
                                          nonneg=True),
+            safety_opm_hold=_num(top, "safety_opm_change_hold_s", "controller", nonneg=True),
             lateral=lateral, longitudinal=longitudinal, estimator=estimator)
         if not 0.5 <= cfg.speed_scale <= 1.0:
             raise ControllerConfigError("controller.speed_scale: must be in [0.5, 1]")

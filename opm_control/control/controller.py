@@ -26,6 +26,10 @@ from .lateral import BicycleParams, LateralController, steady_cornering
 from .longitudinal import LongitudinalController, StopLaw
 from .reference import PlanClock, Reference
 
+#: The safety layer may take a change of OPM up to a step before this controller does: the
+#: rule-4 mirror ends the lenient hold this much earlier than the layer (never looser).
+SAFETY_HOLD_SLACK_S = 0.1
+
 
 class Mode(str, Enum):
     IDLE = "idle"            # no trajectory or no OPM yet: brake held
@@ -100,10 +104,24 @@ class Controller:
             return
         self._opm_target = opm
         self._opm_switch_t = None           # until a trajectory planned after the change
+        self._opm_change_t = None           # the next step's time
         self.opm = self.opm.lenient(opm)
 
     _opm_target = None
     _opm_switch_t: float | None = None
+    _opm_change_t: float | None = None
+
+    def safety_layer_opm(self, t: float):
+        """The OPM of the safety layer's rule 4 at time t (can.yaml opm_change_hold_s,
+        mirrored as safety_opm_change_hold_s): after a change while driving, the more
+        lenient of the old and the new (what this controller has then) for the hold, then
+        the newest; None before any OPM."""
+        if self._opm_target is None:
+            return self.opm
+        if self._opm_change_t is None or \
+                t < self._opm_change_t + self.cfg.safety_opm_hold - SAFETY_HOLD_SLACK_S:
+            return self.opm
+        return self._opm_target
 
     @property
     def opm_pending(self):
@@ -226,24 +244,26 @@ class Controller:
 
     def step(self, est: StateEstimate, t: float) -> ControlOutput:
         self._pedals_now = self.lon.pedal_state(None, None)
+        if self._opm_target is not None and self._opm_change_t is None:
+            self._opm_change_t = t
         out = self._step(est, t)
-        self._keep_to_safety_layer(out, est)
+        self._keep_to_safety_layer(out, est, t)
         # the controller's model of the pedal positions follows every command it sends
         self.lon.commanded(out.throttle, out.brake)
         return out
 
-    def _keep_to_safety_layer(self, out: ControlOutput, est: StateEstimate) -> None:
+    def _keep_to_safety_layer(self, out: ControlOutput, est: StateEstimate, t: float) -> None:
         """The safety layer's rule 4 (opm_control/can/safety.py): the acceleration the pedals
         imply at the current speed (the nominal car's map) within [a_x_min - margin,
-        a_x_max + margin] of the OPM it has, which is the latest /opm/active: the new OPM at
-        once after a change (the controller meanwhile has the lenient one). The command is
+        a_x_max + margin] of the OPM it has (safety_layer_opm: after a change, the lenient
+        one for its hold, then the newest, whatever the plan's transition). The command is
         kept inside (by safety_accel_margin_mps2 less 0.01), so that the layer never clips it
         and the controller's model of the pedal positions stays what the car does: clipped
         behind its back during a change to a tighter OPM, the brake the model assumed was
         not applied, the estimator took the car for 40 % heavier (theta 0.70) and the
         map then over-drove it (1.02 m/s^2 against cautious 0.9, jerk 1.8-2.1 m/s^3)."""
         m = self.cfg.safety_accel_margin
-        opm = self._opm_target if self._opm_target is not None else self.opm
+        opm = self.safety_layer_opm(t)
         if m <= 0.0 or opm is None or (out.throttle <= 0.0 and out.brake <= 0.0):
             return
         m = max(m - 0.01, 0.0)

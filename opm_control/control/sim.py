@@ -134,10 +134,12 @@ class SimResult:
         }
 
 
-def _safety_rule4(ctl, thr: float, brk: float, v: float, margin: float) -> tuple[float, float]:
-    """The safety layer's rule 4 as can_bridge applies it: its OPM is the latest the
-    controller was given (the bridge takes /opm/active at once), the map the nominal car's."""
-    opm = getattr(ctl, "opm_pending", None) or ctl.opm
+def _safety_rule4(ctl, thr: float, brk: float, v: float, margin: float,
+                  t: float) -> tuple[float, float]:
+    """The safety layer's rule 4 as can_bridge applies it: its OPM after a change is the
+    lenient one for its hold, then the newest (Controller.safety_layer_opm); the map the
+    nominal car's."""
+    opm = ctl.safety_layer_opm(t)
     if opm is None:
         return thr, brk
     lmap = ctl.map
@@ -308,7 +310,7 @@ def simulate(profile_or_ref, opm: OPM, options: SimOptions | None = None,
                             "brk": out.brake, "a_req": out.accel_request, **out.debug})
             thr, brk = out.throttle, out.brake
             if opt.safety_margin is not None:
-                thr, brk = _safety_rule4(ctl, thr, brk, state.speed, opt.safety_margin)
+                thr, brk = _safety_rule4(ctl, thr, brk, state.speed, opt.safety_margin, t)
             new = ActuatorCommand(out.steering_angle, thr, brk)
             if delay_steps:
                 pending.append((k + delay_steps, new))

@@ -273,7 +273,8 @@ class CanBridgeNode(Node):
         try:
             opm = opm_from_msg(msg)
             with self._lock:
-                self.bridge.safety.set_opm(opm)
+                # engaged, a tighter OPM takes over after safety.opm_change_hold_s (rule 4)
+                self.bridge.safety.set_opm(opm, self._now())
                 self._opm_source = topics.OPM_ACTIVE
         except ValueError as exc:
             with self._lock:
@@ -570,8 +571,11 @@ class CanBridgeNode(Node):
             stale = self.bridge.rx.monitor.timed_out(now)
             intervals, latencies = list(self._intervals), list(self._latencies)
             opm = safety.opm
+            pending = safety.opm_pending
             max_jitter = self._max_jitter
-            misc = dict(commands=self._commands, bad_commands=self._bad_commands,
+            misc = dict(opm_pending="" if pending is None else
+                        ",".join(f"{v:g}" for v in pending.as_tuple()),
+                        commands=self._commands, bad_commands=self._bad_commands,
                         last_bad_command=self._last_bad_command, opm_source=self._opm_source,
                         opm_refused=self._opm_refused, last_refusal=self._last_refusal,
                         ticks=self._ticks, late_ticks=self._late_ticks,
