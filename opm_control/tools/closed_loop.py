@@ -1023,6 +1023,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
               preference_change: tuple[float, str] | None = None,
               lane_change: tuple[float, str] | None = None,
               lane_change_at_s: tuple[float, str] | None = None,
+              lane_change_node: bool = False,
               lockstep_timeout_s: float = 1.0,
               preload: bool = False, priority: bool = True,
               node_params: Mapping[str, Mapping[str, object]] | None = None,
@@ -1040,6 +1041,8 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     lane_change: (seconds of simulated time after the plan, 'left' or 'right'), or
     lane_change_at_s: (arc length of the route, m, the car's position; direction): a lane
     change request to the lane_change node, which then runs too (module doc).
+    lane_change_node: the lane_change node runs, and gives the planner its path, without a
+    lane change request too (the launch file's arrangement: every node of the stack).
     lockstep_timeout_s: wall-clock seconds mock_vehicle waits for a peer (longer in the VM).
     preload: the nodes are forked from one process that has imported them all (_Launcher: in
     the emulated vcan0 VM the imports are most of a node's start-up), not started one by one.
@@ -1100,20 +1103,22 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     lane_request = lane_change or lane_change_at_s
     if lane_change is not None and lane_change_at_s is not None:
         raise ValueError("lane_change and lane_change_at_s: one of them")
-    if lane_request is not None:
-        if lane_request[1] not in ("left", "right"):
-            raise ValueError(f"lane change direction: 'left' or 'right', got "
-                             f"{lane_request[1]!r}")
+    if lane_request is not None and lane_request[1] not in ("left", "right"):
+        raise ValueError(f"lane change direction: 'left' or 'right', got {lane_request[1]!r}")
+    with_lane = lane_request is not None or lane_change_node
+    if with_lane:
         if not by_path:
-            raise Unsupported("a lane change needs a route without speed limits below the "
-                              "planner's cap (the path goes by /planning/reference_path)")
+            raise Unsupported("the lane_change node needs a route without speed limits below "
+                              "the planner's cap (the path goes by /planning/reference_path)")
         by_path = False     # the lane_change node publishes the path; the OPM triggers the plan
     planner_params = dict(clock_params, route_file="" if by_path else str(route),
                           closed="false", end="stop", diagnostics_period=0.5)
-    if lane_request is not None:
+    if with_lane:
         planner_params["route_file"] = ""
     lane_params = dict(clock_params, route_file=str(route), diagnostics_period=0.5)
-    pref_params: dict = dict(clock_params, preset=preset_name, restore_last="false",
+    # The preference node keeps the wall clock even under sim_time: it has nothing on a clock
+    # but the stamp of its /diagnostics, and /clock would cost it a callback per step.
+    pref_params: dict = dict(preset=preset_name, restore_last="false",
                              state_file=str(work / "preference.yaml"))
     if preset_name == "custom":
         pref_params.update(the_opm.as_dict())
@@ -1179,7 +1184,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         if preload:
             launcher = _Launcher(["mock_vehicle", "controller", "can_bridge", "planner",
                                   "preference"]
-                                 + (["lane_change"] if lane_request is not None else []),
+                                 + (["lane_change"] if with_lane else []),
                                  env, work, ns.exec_prefix)
         rec = _Recorder(ns, domain_id)
         if launcher is not None:
@@ -1192,7 +1197,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             # and the controller are up (mock_vehicle lockstep_expect), whatever their order
             start("can_bridge", bridge_params)
         start("planner", planner_params)
-        if lane_request is not None:
+        if with_lane:
             start("lane_change", lane_params)
         if by_path:
             start("preference", pref_params)
@@ -1203,7 +1208,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             "mock_vehicle and controller to come up")
         wait(planner_says("waiting for a route" if by_path else "waiting for the OPM"),
              start_timeout_s, "the planner to come up" + (" with the OPM" if by_path else ""))
-        if lane_request is not None:
+        if with_lane:
             wait(lambda: bool(rec.status(f"{topics.LANE_CHANGE_NODE}: lanes")),
                  start_timeout_s, "the lane_change node to come up")
         if not sim_time:
@@ -1227,6 +1232,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         lockstep_before = _lockstep_timeouts(rec.status("mock_vehicle: sim"))
         planned = float(cols["t"][-1] - cols["t"][0])
         result["planned_time_s"] = planned
+        result["nodes"] = [p.name for p in procs]
         say(f"[{result['name']}] planned {planned:.1f} s; driving")
 
         outcome = "timeout"
@@ -1344,8 +1350,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         # the nodes are done: stopped before the metrics, which then have the CPU (in the
         # vcan0 VM the metrics' imports and projections took a minute beside them)
         _stop_all(procs)
-        in_force = ([(st, c) for _, st, c in rec.trajectories] if lane_request is not None
-                    else None)
+        in_force = [(st, c) for _, st, c in rec.trajectories] if with_lane else None
         # (imported after the drive: the controller core imports scipy.stats and filterpy,
         # half a minute of start-up in the vcan0 VM)
         from ..control.config import ControllerConfig

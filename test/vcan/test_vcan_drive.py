@@ -1,7 +1,8 @@
 """The whole stack against a real vcan0 (issue 5), run by `make test-vcan`: in the qemu VM of
 .ci/vcan/ (or natively on a host that has vcan0 up).
 
-preference, planner, controller, can_bridge and mock_vehicle run as separate processes, on
+preference, lane_change, planner, controller, can_bridge and mock_vehicle run as separate
+processes (the launch file's arrangement: the planner takes its path from lane_change), on
 mock_vehicle's simulated time in lockstep (the VM emulates the CPU, 15 to 70 times slower than
 the host: the drive takes that much longer but is the same drive), the CAN traffic between
 can_bridge and mock_vehicle on vcan0 through python-can's socketcan interface. A short route
@@ -16,7 +17,7 @@ For the VM (docs/vcan.md, "The drive in the VM"): the nodes are forked from one 
 has imported them all (run_drive preload), all at the same priority, the planner builds its
 NLPs when a plan needs them (prebuild_nlps false: all of them up front is minutes of emulated
 CPU), the preference node, which has nothing on a clock but its /diagnostics, stays on the wall
-clock (each /clock is a Python callback), and mock_vehicle's wall-clock /diagnostics come every
+clock (run_drive's default: each /clock is a Python callback), and mock_vehicle's wall-clock /diagnostics come every
 2 s; a lockstep peer is taken as gone after 120 s of silence (a CI host can deschedule the VM
 for long).
 """
@@ -43,6 +44,8 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.closed_loop,
 
 MIN_ACCEL_PCT = 99.0
 MAX_LATERAL_M = 0.05
+#: Every node of the stack, each a process of its own.
+STACK = ("mock_vehicle", "controller", "can_bridge", "planner", "lane_change", "preference")
 
 
 def _keep_logs(work: Path) -> None:
@@ -71,9 +74,8 @@ def test_stack_drives_a_short_route_on_vcan0_with_a_change_of_preference(tmp_pat
                         bus={"interface": "socketcan", "channel": IFACE}, netns=False,
                         sim_time=True, lockstep_timeout_s=120.0, start_timeout_s=400.0,
                         timeout_s=600.0, work_dir=tmp_path / "drive", name="vcan0-drive",
-                        preload=True, priority=False, node_params={
+                        preload=True, priority=False, lane_change_node=True, node_params={
                             "planner": {"prebuild_nlps": "false"},
-                            "preference": {"use_sim_time": "false"},
                             "mock_vehicle": {"diagnostics_period": "2.0"}}, log=log)
     finally:
         _keep_logs(tmp_path / "drive")
@@ -82,6 +84,7 @@ def test_stack_drives_a_short_route_on_vcan0_with_a_change_of_preference(tmp_pat
     print(json.dumps(shown, indent=1, default=str))
     where = f"(logs in {res['work_dir']}; from the VM, in out/vcan/runs/<id>/io/drive/)"
     assert res["bus"] == f"socketcan {IFACE}"
+    assert sorted(res["nodes"]) == sorted(STACK), res["nodes"]
     assert res["outcome"] == "rest_at_end", f"{res['outcome']}; {res.get('events')} {where}"
     assert res["reached_end"] and abs(res["end_error_m"]) < 1.0, (res["end_error_m"], where)
     assert not any(res["lockstep_timeouts_driving"].values()), res["lockstep_timeouts_driving"]
