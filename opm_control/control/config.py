@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from ..config_fields import number, numbers, section
 from ..paths import config_path
 from .estimator import EstimatorConfig
 from .lateral import LateralConfig
@@ -205,36 +206,15 @@ class ControllerConfig:
 
 
 def _sec(doc, key):
-    if not isinstance(doc.get(key), Mapping):
-        raise ControllerConfigError(f"controller.yaml: missing section '{key}'")
-    return doc[key]
+    return section(doc, key, CONTROLLER_CONFIG_FILE, ControllerConfigError)
 
 
 def _num(sec, key, where, positive=False, nonneg=False) -> float:
-    if key not in sec:
-        raise ControllerConfigError(f"{where}: missing '{key}'")
-    v = sec[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ControllerConfigError(f"{where}.{key}: must be a finite number, got {v!r}")
-    v = float(v)
-    if positive and not v > 0:
-        raise ControllerConfigError(f"{where}.{key}: must be > 0, got {v:g}")
-    if nonneg and not v >= 0:
-        raise ControllerConfigError(f"{where}.{key}: must be >= 0, got {v:g}")
-    return v
+    return number(sec, key, where, ControllerConfigError, positive=positive, nonneg=nonneg)
 
 
 def _list(sec, key, n, where) -> list[float]:
-    v = sec.get(key)
-    if not isinstance(v, list) or (n is not None and len(v) != n) or not v:
-        raise ControllerConfigError(f"{where}.{key}: must be a list of "
-                                    f"{n if n is not None else 'some'} numbers")
-    out = []
-    for x in v:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-            raise ControllerConfigError(f"{where}.{key}: must hold finite numbers, got {x!r}")
-        out.append(float(x))
-    return out
+    return numbers(sec, key, n, where, ControllerConfigError)
 
 
 __all__ = ["ControllerConfig", "ControllerConfigError", "CONTROLLER_CONFIG_FILE"]

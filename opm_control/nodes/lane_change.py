@@ -168,6 +168,14 @@ class LaneChangeNode(Node):
         return car
 
     # -- requests -----------------------------------------------------------------------------
+    def _refuse(self, res: Trigger.Response, message: str) -> Trigger.Response:
+        res.success = False
+        res.message = message
+        self._stats["refused"] += 1
+        self._stats["last_refusal"] = message
+        self._publish_diagnostics()
+        return res
+
     def _on_request(self, direction: str, res: Trigger.Response) -> Trigger.Response:
         car = self._car()
         lead = max(self._cfg.lead_time_s,
@@ -177,21 +185,11 @@ class LaneChangeNode(Node):
             change = plan_lane_change(self._route, self._lanes, car, direction, self._opm,
                                       replace(self._cfg, lead_time_s=lead))
         except LaneChangeRefused as exc:
-            res.success = False
-            res.message = f"{exc.reason}: {exc}"
-            self._stats["refused"] += 1
-            self._stats["last_refusal"] = res.message
-            self.get_logger().warning(f"refused a lane change {direction}: {res.message}")
-            self._publish_diagnostics()
-            return res
+            self.get_logger().warning(f"refused a lane change {direction}: {exc.reason}: {exc}")
+            return self._refuse(res, f"{exc.reason}: {exc}")
         except PlanningError as exc:     # not expected: a bug or a route it cannot handle
-            res.success = False
-            res.message = f"error: {exc}"
-            self._stats["refused"] += 1
-            self._stats["last_refusal"] = res.message
             self.get_logger().error(f"lane change {direction} failed: {exc}")
-            self._publish_diagnostics()
-            return res
+            return self._refuse(res, f"error: {exc}")
         self._lanes = change.lanes
         self._publish_path(change.path)
         self._awaiting = (self.get_clock().now().nanoseconds, change.manoeuvre.s_start)
