@@ -1,25 +1,30 @@
 """The multi-process closed loop (issue 6): drives of the whole stack, every node a process of
 its own (opm_control/tools/closed_loop.py), measured against the ground truth. The nodes run
-on mock_vehicle's simulated time in lockstep (the default: the same drive on a loaded machine;
-up to 2x real time here), or with --real-time on the wall clock.
+on mock_vehicle's simulated time in lockstep (the default: the same drive on a loaded machine,
+as fast as the CPU allows), or with --real-time on the wall clock.
 
     .venv/bin/python bench/closed_loop.py              # table beside the paper's figures
     .venv/bin/python bench/closed_loop.py --json       # one JSON object {"runs": [...]}
     .venv/bin/python bench/closed_loop.py --quick      # the short route only (~2 min)
     .venv/bin/python bench/closed_loop.py --robustness # + IMU noise, heavier car, delay
+    .venv/bin/python bench/closed_loop.py --full       # the whole 5 km rural route
     .venv/bin/python bench/closed_loop.py --real-time  # every node on the wall clock
 
-Default runs, one after another (~9-10 min in all here on the wall clock, less on simulated
-time): the
-1.3 km urban block (config/routes/urban_block.csv, open: start to end, no lap) under the
-cautious, aggressive and road_test presets, and the first 500 m of rural_curvy.csv under
-cautious (the whole 5 km would take 7 min alone). --quick: the 177 m route of the test
-(60 m, a 90 degree turn of R 30 m, 60 m) under aggressive and cautious. --robustness adds,
-on the urban block under cautious (on the short route under aggressive with --quick): IMU
-noise 0.2 m/s^2, a 20 % heavier car (the mock's vehicle_yaml; the controller keeps the
+Default runs: the 1.3 km urban block (config/routes/urban_block.csv, open: start to end, no
+lap) and the first --rural-m (default 2000) m of the curvy rural road (rural_curvy.csv, up to
+80 km/h; --full: all of its 5 km), each under the cautious, aggressive and road_test presets.
+--quick: the 177 m route of the test (60 m, a 90 degree turn of R 30 m, 60 m) under
+aggressive and cautious. --robustness adds, on the urban block under cautious (on the short
+route under aggressive with --quick): IMU noise 0.2 m/s^2 (the default runs have the
+configured 0.05), a 20 % heavier car (the mock's vehicle_yaml; the controller keeps the
 nominal car), and 50 ms extra actuator dead time (mock_vehicle actuator_delay_s; the
-controller is not told). A drive that never left the start (a stale-input stop or a disengagement
-before the car moved) is tried again (--retries, default 1); its failed attempts are listed.
+controller is not told). A drive that never left the start (a stale-input stop or a
+disengagement before the car moved) is tried again (--retries, default 1); its failed
+attempts are listed.
+
+Drives run --jobs at a time (default 2, one per core here), each in a process and a network
+namespace of its own: on simulated time the lockstep makes a drive's result independent of
+how busy the machine is, so running them side by side changes the wall time, not the figures.
 
 The paper's figures (Bae et al. 2019): jerk compliance 88.3 % (cautious, OPM #1) and 81.4 %
 (aggressive, OPM #2) in simulation, lateral error below 5 cm. Needs root and `ip netns`;
@@ -28,8 +33,10 @@ without them it prints why and exits 2.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
 import math
+import multiprocessing
 import os
 import random
 import sys
@@ -47,8 +54,17 @@ from opm_control.tools.report import (PAPER_INSIDE_PCT, PAPER_LATERAL_M,  # noqa
 
 EXTRA = ("outcome", "time_base", "preset", "imu_noise", "mass_factor", "extra_delay", "samples",
          "jerk_compliance_instant_pct", "accel_compliance_estimated_pct", "end_error_m",
-         "max_abs_j_x", "max_abs_j_y", "sim_overruns", "sample_gaps", "jerk_violations",
+         "max_abs_j_x", "max_abs_j_y", "sim_overruns", "sample_gaps", "samples_missing_accel",
+         "samples_missing_jerk", "record", "jerk_violations",
          "wall_s", "attempts", "failed_attempts", "supported", "reason")
+#: A bench drive plans once and never replans: the planner builds the one NLP size it needs
+#: (its default, all 24 up front for replans without a build, is ~3 s of CPU per drive).
+NODE_PARAMS = {"planner": {"prebuild_nlps": "false"}}
+#: The paper's OPM #1 and #2 and its road test.
+PRESETS = ("cautious", "aggressive", "road_test")
+#: Simulated seconds per wall-clock second at most (the lockstep holds it to what the CPU
+#: gives): no cap to speak of, a bench drive has no wall-clock event to keep pace with.
+REAL_TIME_FACTOR = 20.0
 
 
 def runs(args, work: Path) -> list[dict]:
@@ -58,11 +74,15 @@ def runs(args, work: Path) -> list[dict]:
                 dict(name="turn177-cautious", route=short, opm="cautious")]
         robust = dict(route=short, opm="aggressive", base="turn177-aggressive")
     else:
-        rural = truncate_route("rural_curvy.csv", work / "rural_curvy_500m.csv", 500.0)
-        plan = [dict(name="urban-cautious", route="urban_block.csv", opm="cautious"),
-                dict(name="urban-aggressive", route="urban_block.csv", opm="aggressive"),
-                dict(name="urban-road_test", route="urban_block.csv", opm="road_test"),
-                dict(name="rural500-cautious", route=rural, opm="cautious")]
+        if args.full:
+            rural, tag = "rural_curvy.csv", "rural"
+        else:
+            tag = f"rural{args.rural_m:.0f}"
+            rural = truncate_route("rural_curvy.csv", work / f"rural_curvy_{args.rural_m:.0f}m.csv",
+                                   args.rural_m)
+        plan = [dict(name=f"{where}-{opm}", route=route, opm=opm)
+                for where, route in (("urban", "urban_block.csv"), (tag, rural))
+                for opm in PRESETS]
         robust = dict(route="urban_block.csv", opm="cautious", base="urban-cautious")
     if args.robustness:
         b = robust.pop("base")
@@ -74,10 +94,35 @@ def runs(args, work: Path) -> list[dict]:
     return plan
 
 
-def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True) -> dict:
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _domain(base: int, i: int) -> int:
+    """The DDS domain of drive i: distinct for every drive of the run, within 1..100."""
+    return 1 + (base - 1 + i) % 100
+
+
+def _worker_init() -> None:
+    """A worker ends its drive (SIGINT: run_drive stops its nodes) when the bench dies."""
+    import ctypes
+    import signal
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGINT)    # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True,
+          domain_id: int | None = None) -> dict:
     """One run; a drive that never left the start (a stop or a disengagement before the car
     moved: see the report of the attempt) is tried again, up to retries times, and every
     failed attempt is listed in the run's failed_attempts."""
+    if domain_id is not None:
+        # a DDS domain of its own: drives side by side are in network namespaces of their
+        # own, but Fast DDS's shared-memory transport is not (its ports live in /dev/shm and
+        # are numbered by domain): in one domain, one drive's recorder got the other's samples
+        os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     spec = dict(spec)
     name = spec.pop("name")
     route = spec.pop("route")
@@ -86,8 +131,10 @@ def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True) -> d
     failed: list[str] = []
     for attempt in range(retries + 1):
         try:
-            res = run_drive(route, opm, timeout_s=400.0, work_dir=work / f"{name}.{attempt}",
-                            name=name, log=log, sim_time=sim_time, **spec)
+            res = run_drive(route, opm, timeout_s=900.0, work_dir=work / f"{name}.{attempt}",
+                            name=name, log=log, sim_time=sim_time,
+                            real_time_factor=REAL_TIME_FACTOR, node_params=NODE_PARAMS,
+                            preload=True, **spec)
         except Unsupported as exc:
             return {"name": name, "route": route_name, "supported": False, "reason": str(exc),
                     **{k: spec.get(k) for k in ("imu_noise", "mass_factor", "extra_delay")}}
@@ -141,6 +188,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="every node on the wall clock (default: simulated time, lockstep)")
     ap.add_argument("--robustness", action="store_true",
                     help="add IMU noise 0.2, mass x1.2 and 50 ms delay runs")
+    ap.add_argument("--full", action="store_true",
+                    help="the whole 5 km rural route (default: its first --rural-m)")
+    ap.add_argument("--rural-m", type=float, default=2000.0,
+                    help="metres of the rural route driven without --full (default 2000)")
+    ap.add_argument("--jobs", type=int, default=2,
+                    help="drives at a time, each in processes of its own (default 2)")
     ap.add_argument("--only", help="comma-separated substrings of run names to keep")
     ap.add_argument("--work-dir", help="keep logs and samples here (default: a temp folder)")
     ap.add_argument("--retries", type=int, default=1,
@@ -150,19 +203,29 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work_dir or tempfile.mkdtemp(prefix="opm_closed_loop_"))
     work.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_log"))
-    log = (lambda m: print(m, file=sys.stderr, flush=True))
-    results, t0 = [], time.monotonic()
-    try:
-        for spec in runs(args, work):
-            results.append(drive(spec, work, log, args.retries, not args.real_time))
-            r = results[-1]
-            log(f"[{r['name']}] {r.get('outcome', r.get('reason', ''))}: jerk "
-                f"{_f(r.get('jerk_compliance_pct'), '.1f')} %, lateral max "
-                f"{_f(r.get('lateral_error_max_m'), '.3f')} m, "
-                f"{time.monotonic() - t0:.0f} s so far")
-    except Unavailable as exc:
-        print(f"closed loop: network namespaces unavailable: {exc}", file=sys.stderr)
-        return 2
+    t0 = time.monotonic()
+    plan = runs(args, work)
+    results: list[dict | None] = [None] * len(plan)
+    # spawn, not fork: a fresh interpreter per worker, no rclpy or DDS state inherited
+    with concurrent.futures.ProcessPoolExecutor(
+            max_workers=max(1, args.jobs), mp_context=multiprocessing.get_context("spawn"),
+            initializer=_worker_init) as pool:
+        base = int(os.environ["ROS_DOMAIN_ID"])
+        futures = {pool.submit(drive, spec, work, _log, args.retries, not args.real_time,
+                               _domain(base, i)): i
+                   for i, spec in enumerate(plan)}
+        try:
+            for fut in concurrent.futures.as_completed(futures):
+                r = results[futures[fut]] = fut.result()
+                _log(f"[{r['name']}] {r.get('outcome', r.get('reason', ''))}: jerk "
+                     f"{_f(r.get('jerk_compliance_pct'), '.1f')} %, lateral max "
+                     f"{_f(r.get('lateral_error_max_m'), '.3f')} m, "
+                     f"{time.monotonic() - t0:.0f} s so far")
+        except Unavailable as exc:
+            for f in futures:
+                f.cancel()
+            print(f"closed loop: network namespaces unavailable: {exc}", file=sys.stderr)
+            return 2
     out = [run_record(r, EXTRA) for r in results]
     if args.json:
         print(json.dumps(clean({"runs": out, "wall_s": round(time.monotonic() - t0, 1),

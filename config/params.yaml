@@ -26,6 +26,11 @@ planner:
     frame_id: map
     # Vehicle speed cap on top of the route's own limits (50 km/h: urban).
     v_max_kmh: 50.0
+    # The jerk limits are planned at OPM * (1 - jerk_margin): headroom for the car's tracking
+    # around a plan that rides them. Measured in the multi-process closed loop (bench, urban
+    # block): 0.04 left the tight turns at 98.6-99.3 % jerk compliance (aggressive, road_test);
+    # 0.08 gives 99.6 %, for 0.6 % more travel time (PlannerConfig's own default: 0.04).
+    jerk_margin: 0.08
     # Output resolution along the route, m.
     ds: 1.0
     # Odometry older than this (s) is not taken as the vehicle's current state.
@@ -176,6 +181,9 @@ mock_vehicle:
     driver_torque: 0.0          # Nm on the column (simulated driver, + left)
     driver_brake_pedal: 0.0     # 0..1
     driver_accel_pedal: 0.0     # 0..1
+    # CSV the node writes the ground truth to itself, at ground_truth_rate_hz: t, x, y, yaw,
+    # v_x, v_y, yaw_rate, a_x, a_y, j_x, j_y (a record no DDS loss can thin); empty: none.
+    record_file: ""
     # Seconds between /diagnostics messages.
     diagnostics_period: 1.0
 
@@ -198,4 +206,6 @@ controller:
     # stops 0.8-1.6 m past the end of the route (0.2 m without), as the positions reach it
     # 20-50 ms late; with it, the departure from rest keeps inside the jerk limit (issue 6).
     use_pedal_feedback: false
+    # CSV the node writes its estimates to at every step: t, a_x, a_y, j_x, j_y; empty: none.
+    record_file: ""
     diagnostics_period: 1.0

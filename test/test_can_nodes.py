@@ -814,6 +814,26 @@ def test_simulated_clock_faster_than_real_time(rig):
 
 
 @ros
+def test_the_real_time_factor_is_writable(rig):
+    """mock_vehicle's real_time_factor is a parameter of the running simulation (the closed
+    loop starts a drive slow and runs it fast once the plan is there): out of range it is
+    refused with the reason; in range it paces the simulated time from then on."""
+    rig.start(MOCK, diagnostics_period=0.5, publish_clock="true")
+    rig.wait(lambda: float(rig.mock("sim").get("t", 0)) > 0.5, 30, "the simulation running")
+    for bad in (0.0, -1.0, 5000.0):
+        res = rig.client.set_params(MOCK, check=False, real_time_factor=bad)
+        assert not res[0].successful and "real_time_factor" in res[0].reason, (bad, res[0])
+    assert float(rig.mock("sim")["real_time_factor"]) == 1.0
+    rig.client.set_params(MOCK, real_time_factor=0.25)
+    t_sim, t_wall = float(rig.mock("sim")["t"]), time.monotonic()
+    rig.wait(lambda: time.monotonic() - t_wall >= 4.0, 10, "4 s of wall clock")
+    ratio = (float(rig.mock("sim")["t"]) - t_sim) / (time.monotonic() - t_wall)
+    assert rig.mock("sim")["real_time_factor"] == "0.25"
+    # (a loaded machine can only make it slower; at 1.0 it would be about 1)
+    assert ratio <= 0.25 * 1.3 + 0.5 / 4.0, ratio
+
+
+@ros
 @pytest.mark.parametrize("start", ["together", "bridge_first_mock_bus_late",
                                    "mock_first_bridge_bus_late"])
 def test_lockstep_start_up_in_any_order(rig, start):

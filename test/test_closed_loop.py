@@ -58,6 +58,11 @@ def _assert_completed(res, as_planned: bool = True):
     # every node kept up with simulated time while the car drove
     assert not any(res.get("lockstep_timeouts_driving", {}).values()), (
         res["lockstep_timeouts_driving"], where)
+    # samples of a lost message are left out of the compliance: on simulated time (reliable
+    # samples) there must be almost none, or the figures would not be the drive's
+    if res["time_base"].startswith("simulated"):
+        for k in ("samples_missing_accel", "samples_missing_jerk"):
+            assert res[k] <= 0.01 * res["samples"], (k, res[k], res["samples"])
     return where
 
 

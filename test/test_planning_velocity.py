@@ -215,9 +215,11 @@ def test_acceleration_above_the_new_limit(planner, s_curve):
     assert p.a_x[0] == 1.8
     m = p.violations(new, include_transition=True)
     assert m["j_x_max"] <= TOL                      # comes down at the jerk limit
-    # ... as fast as it allows: 1.8 -> 0.9 at 0.6 m/s^3 takes 1.5 s
+    # ... as fast as it allows: 1.8 -> 0.9 at the planned 0.6 (1 - jerk_margin) m/s^3 takes
+    # 1.5 s / (1 - jerk_margin)
+    ramp = (1.8 - 0.9) / (new.j_x_max * (1.0 - planner.config.jerk_margin))
     t_in = np.interp(p.inside_from_s, p.s, p.t)
-    assert t_in < 1.5 / 0.8 + 0.5
+    assert t_in < ramp / 0.8 + 0.5
     assert_within(p, new, start=int(np.searchsorted(p.s, p.inside_from_s)))
 
 

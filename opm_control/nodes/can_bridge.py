@@ -82,7 +82,7 @@ SIM_CATCH_UP = 5
 SIM_TIME_EPS = 1e-6
 #: Under use_sim_time, wall-clock s a tick waits for the reader thread to take the feedback
 #: of the slot before (see _await_reader).
-READER_WAIT_S = 0.05
+READER_WAIT_S = 0.5
 #: Under use_sim_time, wall-clock s a tick of an engaged bridge waits for its executor to take
 #: a command when the newest is half the command timeout old (see _await_command).
 COMMAND_WAIT_S = 1.0
@@ -405,7 +405,8 @@ class CanBridgeNode(Node):
         a reader thread that the process starves of CPU (measured with the load at 4x the
         cores) has them only in the socket, and the tick would judge them missing: a
         feedback timeout that is the host's, not the car's. Frames that do not come are
-        still judged missing, READER_WAIT_S later."""
+        still judged missing, READER_WAIT_S later. (50 ms was not enough with two drives
+        side by side on the 2 cores: the bench's runs disengaged for a feedback timeout.)"""
         want = due - self._period - SIM_TIME_EPS
         checkers = self.bridge.rx.monitor.checkers
 

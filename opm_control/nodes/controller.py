@@ -33,7 +33,7 @@ from ..ros.convert import (command_to_msg, estimate_accel_msg, estimate_jerk_msg
                            twist_from_msg)
 from ..ros.params import declare as declare_from_config
 from ..ros.qos import LATCHED, STREAM
-from ..ros.runner import run
+from ..ros.runner import open_record, run
 from ..vehicle.params import VehicleParams
 
 DESCRIPTIONS = {
@@ -45,6 +45,7 @@ DESCRIPTIONS = {
     "reorder_window_s": "s the measurements are held to reach the estimator in stamp order",
     "use_pedal_feedback": "feed the actual pedal positions of /vehicle/pedals to the estimator "
                           "and the longitudinal law",
+    "record_file": "CSV of the estimates at every step (t, a_x, a_y, j_x, j_y); empty: none",
     "diagnostics_period": "seconds between /diagnostics messages",
 }
 
@@ -73,6 +74,7 @@ class ControllerNode(Node):
         self._resume_until: float | None = None
         self._pedals = 0              # /vehicle/pedals messages taken
         self._bad_pedals = 0          # and refused as malformed
+        self._record = open_record(cfg["record_file"], "t,a_x,a_y,j_x,j_y")
 
         self._pub_cmd = self.create_publisher(JointState, topics.CONTROL_COMMAND, STREAM)
         self._pub_acc = self.create_publisher(AccelStamped, topics.ESTIMATED_ACCEL, STREAM)
@@ -176,6 +178,9 @@ class ControllerNode(Node):
         self._est.pedals_modelled(t, *self._ctl.pedal_model())
         self._step_us.append((time.perf_counter() - start) * 1e6)
         self._last_out = out
+        if self._record is not None:
+            self._record.write(f"{t:.6f},{est.a_x:.6g},{est.a_y:.6g},{est.j_x:.6g},"
+                               f"{est.j_y:.6g}\n")
         stamp = time_msg(t)
         self._pub_cmd.publish(command_to_msg(out.steering_angle, out.throttle, out.brake,
                                              out.accel_request, stamp))
@@ -183,6 +188,10 @@ class ControllerNode(Node):
         self._pub_jerk.publish(estimate_jerk_msg(est, stamp, self._frame))
         if self._pub_odom.get_subscription_count():
             self._pub_odom.publish(estimate_odometry_msg(est, stamp, self._world, self._frame))
+
+    def close(self) -> None:
+        if self._record is not None:
+            self._record.close()
 
     def _publish_diagnostics(self) -> None:
         out = self._last_out

@@ -63,7 +63,7 @@ from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time
 from ..ros.params import declare as declare_from_config
 from ..ros.params import defaults
 from ..ros.qos import STREAM
-from ..ros.runner import run
+from ..ros.runner import open_record, run
 from ..vehicle import MockVehicle, VehicleParams
 from ..vehicle.params import SensorParams
 
@@ -80,8 +80,6 @@ DESCRIPTIONS = {
     "initial_yaw": "initial heading, rad (counter-clockwise from x)",
     "initial_speed": "initial speed, m/s (the actuators start holding it)",
     "publish_clock": "publish /clock from the simulated time (start 0 s)",
-    "real_time_factor": "simulated seconds per wall-clock second (> 0); with lockstep, the "
-                        "most it may be",
     "lockstep": "with publish_clock: after each /clock wait for the bridge's command frame "
                 "and the controller's command of that instant",
     "lockstep_timeout_s": "wall-clock s a peer may take to answer before it is taken as gone",
@@ -95,6 +93,8 @@ DESCRIPTIONS = {
     "sensor_noise_scale": "factor on every sensor noise and bias of vehicle.yaml (0: exact)",
     "sensor_seed": "sensor noise seed; -1: the seed of vehicle.yaml",
     "actuator_delay_s": "s of dead time before the actuators follow a command (robustness)",
+    "record_file": "CSV of the ground truth at ground_truth_rate_hz (t, x, y, yaw, v_x, v_y, "
+                   "yaw_rate, a_x, a_y, j_x, j_y), written by the node; empty: none",
     "diagnostics_period": "s between /diagnostics messages",
 }
 #: Writable at run time: name -> (description, lowest, highest) (None: a bool).
@@ -107,7 +107,11 @@ WRITABLE = {
     "driver_torque": ("simulated driver's column torque, Nm (+ left)", -20.0, 20.0),
     "driver_brake_pedal": ("simulated driver's brake pedal, 0..1", 0.0, 1.0),
     "driver_accel_pedal": ("simulated driver's accelerator pedal, 0..1", 0.0, 1.0),
+    "real_time_factor": ("simulated seconds per wall-clock second; with lockstep, the most "
+                         "it may be", 0.01, 1000.0),
 }
+#: Of WRITABLE, the ones that are not fault injection.
+PACING = {"real_time_factor"}
 CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
@@ -170,8 +174,6 @@ class MockVehicleNode(Node):
             reason = self._check(name, self._inject[name])
             if reason:
                 raise ValueError(reason)
-        if not cfg["real_time_factor"] > 0:
-            raise ValueError(f"real_time_factor: must be > 0, got {cfg['real_time_factor']}")
         if cfg["lockstep"] and not cfg["publish_clock"]:
             raise ValueError("lockstep: needs publish_clock (the simulation owns the time)")
         if not cfg["lockstep_timeout_s"] > 0:
@@ -198,7 +200,7 @@ class MockVehicleNode(Node):
         self._gnss = params.sensors.gnss
         self._imu_base = self.mock.sensors.imu.p
         self._rng = np.random.default_rng(params.sensors.seed + 1)
-        self._rtf = float(cfg["real_time_factor"])
+        self._rtf = float(self._inject["real_time_factor"])
         self._publish_clock = bool(cfg["publish_clock"])
         self._world, self._base = str(cfg["world_frame"]), str(cfg["base_frame"])
         self._period = float(cfg["diagnostics_period"])
@@ -235,6 +237,9 @@ class MockVehicleNode(Node):
         self._lock_wait_s = 0.0              # wall-clock s spent waiting, all peers
         self._answer_s = 0.0                 # running mean of a lockstep wait, wall-clock s
         self._clock_repeats = 0
+        self._gt_published = 0               # /sim/ground_truth messages sent
+        self._record = open_record(cfg["record_file"],
+                                   "t,x,y,yaw,v_x,v_y,yaw_rate,a_x,a_y,j_x,j_y")
 
         self._pub_odom = self.create_publisher(Odometry, topics.ODOMETRY, STREAM)
         self._pub_gt = self.create_publisher(Odometry, topics.GROUND_TRUTH, STREAM)
@@ -291,10 +296,15 @@ class MockVehicleNode(Node):
         with self._lock:
             self._inject.update(changed)
             self._apply_injection()
-        self.get_logger().warning(f"fault injection: {changed}")
+        faults = {k: v for k, v in changed.items() if k not in PACING}
+        if faults:
+            self.get_logger().warning(f"fault injection: {faults}")
+        if "real_time_factor" in changed:
+            self.get_logger().info(f"real_time_factor {self._rtf:g}")
 
     def _apply_injection(self) -> None:
         j, m = self._inject, self.mock
+        self._rtf = float(j["real_time_factor"])
         m.faults.mdps, m.faults.brake = bool(j["mdps_fault"]), bool(j["brake_fault"])
         m.driver.torque = float(j["driver_torque"])
         m.driver.brake_pedal = float(j["driver_brake_pedal"])
@@ -399,11 +409,6 @@ class MockVehicleNode(Node):
     # -- the simulation thread -------------------------------------------------------------------
     def _simulate(self) -> None:
         dt = self.mock.dt
-        period = dt / self._rtf
-        # On /clock the simulated time is ours: when late, let it slip rather than catch up
-        # in a burst (a burst moves /clock ahead of frames still queued at the receivers).
-        # On the wall clock, catch up on short delays to stay with it.
-        max_lag = 2 * period if self._publish_clock else MAX_LAG_S
         if self._publish_clock:
             # the time starts once this end of the bus can hear: a peer answering the first
             # /clock (the bridge's command frame of the slot) must reach an open socket
@@ -411,6 +416,11 @@ class MockVehicleNode(Node):
                 pass
         due = time.monotonic()
         while not self._stop.is_set():
+            period = dt / self._rtf           # (writable: read at every step)
+            # On /clock the simulated time is ours: when late, let it slip rather than catch
+            # up in a burst (a burst moves /clock ahead of frames still queued at the
+            # receivers). On the wall clock, catch up on short delays to stay with it.
+            max_lag = 2 * period if self._publish_clock else MAX_LAG_S
             wall = time.monotonic()
             if wall < due:
                 time.sleep(min(due - wall, 0.05))
@@ -460,8 +470,14 @@ class MockVehicleNode(Node):
                 waited = state.t
         self.link.send(frames)
         if steps % self._gt_every == 0:     # (messages are built only for subscribers)
+            if self._record is not None:
+                st = state
+                self._record.write(",".join(f"{v:.9g}" for v in (
+                    st.t, st.x, st.y, st.yaw, st.vx, st.vy, st.yaw_rate, st.a_x, st.a_y,
+                    st.j_x, st.j_y)) + "\n")
             if self._pub_gt.get_subscription_count():
                 self._pub_gt.publish(ground_truth_msg(state, stamp, self._world, self._base))
+                self._gt_published += 1
             if self._pub_acc.get_subscription_count():
                 self._pub_acc.publish(accel_msg(state, stamp, self._base,
                                                 (state.yaw_rate - yaw_rate) / dt))
@@ -506,7 +522,8 @@ class MockVehicleNode(Node):
                            steering_angle=s.steering_angle, throttle=s.throttle, brake=s.brake,
                            standstill=s.standstill, mdps_active=m.mdps_active,
                            rejected=m.rejected, unknown=m.unknown, **self._inject)
-            sim = dict(t=s.t, steps=self._steps, real_time_factor=self._rtf,
+            sim = dict(t=s.t, steps=self._steps, ground_truth_published=self._gt_published,
+                       real_time_factor=self._rtf,
                        measured_real_time_factor=self._rtf_measured, overruns=self._overruns,
                        publish_clock=self._publish_clock, lockstep=self._lockstep,
                        lockstep_expecting=",".join(sorted(self._expected)),
@@ -547,6 +564,8 @@ class MockVehicleNode(Node):
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.link.close()
+        if self._record is not None:
+            self._record.close()
 
 
 def arm_shutdown_guard(seconds: int = SHUTDOWN_GRACE_S) -> None:

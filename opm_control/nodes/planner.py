@@ -60,6 +60,8 @@ DESCRIPTIONS = {
     "end": "'stop' (come to rest at the end) or 'free'",
     "frame_id": "frame of the route, the trajectory and the path",
     "v_max_kmh": "vehicle speed cap, km/h, on top of the route's speed limits",
+    "jerk_margin": "the jerk limits are planned at OPM * (1 - jerk_margin), [0, 0.2): "
+                   "headroom for the car's tracking",
     "ds": "output resolution, m",
     "state_timeout": "odometry older than this (s) is not used as the current state",
     "speed_tolerance": "replan from the measured speed when it differs from the plan by "
@@ -104,7 +106,8 @@ class PlannerNode(Node):
                              f"{cfg['replan_lookahead_s']!r}")
         self._cfg = cfg
         self._planner = VelocityPlanner(PlannerConfig(ds=float(cfg["ds"]),
-                                                      v_max=float(cfg["v_max_kmh"]) * KMH))
+                                                      v_max=float(cfg["v_max_kmh"]) * KMH,
+                                                      jerk_margin=float(cfg["jerk_margin"])))
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._route: Route | None = None

@@ -53,7 +53,11 @@ class PlannerConfig:
         limits. Measured in-process on the urban block (control/sim.py): 4 % costs 0.4-0.5 %
         of travel time and lifts the estimator's jerk compliance from 98.8 to 99.5 %
         (cautious) and from 99.0 to 100 % (aggressive); the true one from 99.6 to 99.8 % and
-        99.75 to 100 %.
+        99.75 to 100 %. In the multi-process loop (bench/closed_loop.py, the stack's input
+        and actuation latencies) 4 % left the tight urban turns at 98.6-99.3 % (true jerk,
+        aggressive and road_test, turn entries and exits at j_y 0.60-0.89 against 0.6);
+        8 % costs another 0.6 % of travel time and gives 99.6-99.65 % (estimated 99.1-99.6):
+        the planner node plans with its jerk_margin parameter (config/params.yaml, 0.08).
     window: most NLP segments in one solve; longer plans are solved in windows of this size
         that overlap by the stopping distance, each starting exactly at the state the previous
         one reached there (receding horizon; the time grows linearly with length).

@@ -3,12 +3,22 @@ from __future__ import annotations
 
 import gc
 import sys
-from typing import Callable
+from typing import Callable, TextIO
 
 import rclpy
 from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
 from rclpy.node import Node
+
+
+def open_record(path: str, header: str) -> TextIO | None:
+    """A node's own CSV record (its record_file parameter): line-buffered, so that what was
+    written is on disk whenever the process ends; None for an empty path."""
+    if not path:
+        return None
+    f = open(path, "w", encoding="utf-8", buffering=1)
+    f.write(header + "\n")
+    return f
 
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None, threads: int = 1) -> int:

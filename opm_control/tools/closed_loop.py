@@ -152,6 +152,13 @@ TAIL_S = 1.0                # s recorded after the rest
 #: (wall-clock work the lockstep does not wait for) spans as much simulated time as on the car
 #: at most this many times over.
 DEFAULT_REAL_TIME_FACTOR = 2.0
+#: Under sim_time, the most simulated seconds per wall-clock second until the plan is there:
+#: the standing car's lockstep costs as much CPU per simulated second as driving, and run
+#: fast it starved the starting planner (two bench drives side by side: no plan in 90 s).
+STARTUP_REAL_TIME_FACTOR = 1.0
+#: The nodes' own records in a drive's work folder (their record_file parameters).
+TRUTH_CSV = "ground_truth.csv"
+ESTIMATES_CSV = "estimates.csv"
 #: Relative tolerance of the check of a plan against the OPM (its grid's rounding).
 PLAN_TOL = 0.01
 #: s after a change of preference's transition ends in the plan before the new OPM is the
@@ -438,9 +445,10 @@ class _HostNetwork:
 
 # -- the recorder: a ROS client in a thread inside the namespace --------------------------------
 class _Recorder:
-    def __init__(self, ns: NetNamespace, domain_id: int):
+    def __init__(self, ns: NetNamespace, domain_id: int, reliable: bool = False):
         self.ns = ns
         self.domain_id = domain_id
+        self.reliable = reliable
         self.lock = threading.Lock()
         self.trajectories: list[tuple[float, float, dict]] = []  # (monotonic, stamp, arrays)
         self.truth: list[tuple] = []       # (stamp, x, y, yaw, vx, vy, r)
@@ -451,6 +459,7 @@ class _Recorder:
         self.diag: dict[str, dict[str, str]] = {}
         self.events: list[tuple[float, str, str]] = []   # (monotonic, status, message) changes
         self._calls: queue.Queue = queue.Queue()
+        self._param_clients: dict = {}
         self._ready = threading.Event()
         self._running = True
         self._error: BaseException | None = None
@@ -516,8 +525,12 @@ class _Recorder:
         # a full writer history up to max_blocking_time, 100 ms); with reliable readers here
         # about half the drives ended in a stale-input stop on this shared machine, with best
         # effort none of the next ones did. A sample lost shows as a gap (sample_gaps).
+        # On simulated time (reliable) a writer held up holds up the lockstep, not the
+        # car: there the samples are reliable (best effort, two drives side by side lost
+        # 3-6 % of them).
         SAMPLES = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST,
-                             reliability=ReliabilityPolicy.BEST_EFFORT)
+                             reliability=ReliabilityPolicy.RELIABLE if self.reliable
+                             else ReliabilityPolicy.BEST_EFFORT)
         n = self.node
 
         def ns_of(stamp) -> int:
@@ -568,7 +581,7 @@ class _Recorder:
         # every node at the moment that matters
         self._path_pub = n.create_publisher(PathMsg, topics.REFERENCE_PATH, LATCHED)
         from rcl_interfaces.srv import SetParametersAtomically
-        self._pref = n.create_client(
+        self._param_clients[topics.PREFERENCE_NODE] = n.create_client(
             SetParametersAtomically, f"/{topics.PREFERENCE_NODE}/set_parameters_atomically")
         from std_srvs.srv import Trigger
         self._lane = {d: n.create_client(Trigger, f"/{topics.LANE_CHANGE_NODE}/{name[2:]}")
@@ -584,19 +597,29 @@ class _Recorder:
         """The passenger's request: the preference node's preset parameter, by the
         set_parameters_atomically service (as `python -m opm_control.pref` sends it).
         (accepted, reason)."""
+        from ..preference import PRESET_KEY
+        return self.set_param(topics.PREFERENCE_NODE, PRESET_KEY, preset, timeout)
+
+    def set_param(self, node: str, name: str, value, timeout: float = 30.0) -> tuple[bool, str]:
+        """One parameter of a node, by its set_parameters_atomically service: (accepted,
+        reason)."""
         from rcl_interfaces.srv import SetParametersAtomically
         from rclpy.parameter import Parameter
-
-        from ..preference import PRESET_KEY
-        req = SetParametersAtomically.Request(
-            parameters=[Parameter(PRESET_KEY, value=preset).to_parameter_msg()])
-        if not self.run(lambda: self._pref.service_is_ready()):
-            raise DriveError(f"the preference service is not available ({self._pref.srv_name})")
-        future = self.run(lambda: self._pref.call_async(req))
+        client = self._param_clients.get(node)
+        if client is None:
+            client = self._param_clients[node] = self.run(lambda: self.node.create_client(
+                SetParametersAtomically, f"/{node}/set_parameters_atomically"))
         deadline = time.monotonic() + timeout
+        while not self.run(lambda: client.service_is_ready()):
+            if time.monotonic() > deadline:
+                raise DriveError(f"{client.srv_name} is not available")
+            time.sleep(0.05)
+        req = SetParametersAtomically.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()])
+        future = self.run(lambda: client.call_async(req))
         while not future.done():
             if time.monotonic() > deadline:
-                raise DriveError(f"no answer to the preference request within {timeout:g} s")
+                raise DriveError(f"no answer from {client.srv_name} within {timeout:g} s")
             time.sleep(0.01)
         res = future.result().result
         return bool(res.successful), str(res.reason)
@@ -852,7 +875,10 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
     jy[1:] = np.diff(ay) / d_t
     ok = np.ones(len(x), bool)
     ok[1:] = ~gaps
-    jw = np.arange(len(x))[w][ok[w]]
+    # a sample whose acceleration message was lost is left out (and counted), not judged
+    have_a = np.isfinite(ax) & np.isfinite(ay)
+    have_j = np.isfinite(jx) & np.isfinite(jy)
+    jw = np.arange(len(x))[w][ok[w] & have_j[w]]
 
     # the OPM in force at each sample: the first; with a change of preference, the more
     # lenient of both from the request to the end of the planner's transition, the new one
@@ -889,21 +915,26 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
     def newest(table, t):
         if len(table) == 0:
             return np.full((len(t), 2), math.nan)
-        k = np.clip(np.searchsorted(table[:, 0], t, side="right") - 1, 0, len(table) - 1)
+        # (1 us: a stamp read back from text must still find the estimate of its own instant)
+        k = np.clip(np.searchsorted(table[:, 0], t + 1e-6, side="right") - 1, 0,
+                    len(table) - 1)
         return table[k, 1:3]
     iw = np.arange(len(x))[w]
     est_a = newest(ea, stamp[w])
     est_j = newest(ej, stamp[w])
-    in_accel = inside(iw, ax[w], ay[w])
+    aw = iw[have_a[w]]
+    in_accel = inside(aw, ax[aw], ay[aw])
     in_jerk = inside(jw, np.zeros(len(jw)), np.zeros(len(jw)), jx[jw], jy[jw])
-    in_inst = inside(iw, np.zeros(len(iw)), np.zeros(len(iw)), jxi[w], jyi[w])
+    have_ji = np.isfinite(jxi) & np.isfinite(jyi)
+    iiw = iw[have_ji[w]]
+    in_inst = inside(iiw, np.zeros(len(iiw)), np.zeros(len(iiw)), jxi[iiw], jyi[iiw])
     in_est_a = inside(iw, est_a[:, 0], est_a[:, 1])
     in_est_j = inside(iw, np.zeros(len(iw)), np.zeros(len(iw)), est_j[:, 0], est_j[:, 1])
     for k, seg in enumerate(segments):
-        sel_a, sel_j = which[iw] == k, which[jw] == k
-        seg.update(samples=int(np.sum(sel_a)), accel_compliance_pct=pct(in_accel[sel_a]),
+        sel, sel_a, sel_j = which[iw] == k, which[aw] == k, which[jw] == k
+        seg.update(samples=int(np.sum(sel)), accel_compliance_pct=pct(in_accel[sel_a]),
                    jerk_compliance_pct=pct(in_jerk[sel_j]),
-                   jerk_compliance_estimated_pct=pct(in_est_j[sel_a]))
+                   jerk_compliance_estimated_pct=pct(in_est_j[sel]))
     ey = e_y[w]
     rested = len(rest) > 0
     out.update({
@@ -911,6 +942,9 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
         "reached_end": bool(rested and abs(geo.s_end - s[i1]) <= END_RADIUS),
         "travel_time_s": float(t_sim[i1] - t_sim[i0]) if rested else math.nan,
         "samples": int(i1 - i0 + 1),
+        # samples of the drive left out for a lost message (accel; jerk: either end's)
+        "samples_missing_accel": int(len(iw) - len(aw)),
+        "samples_missing_jerk": int(np.sum(ok[w]) - len(jw)),
         "accel_compliance_pct": pct(in_accel),
         "jerk_compliance_pct": pct(in_jerk),
         "jerk_compliance_instant_pct": pct(in_inst),
@@ -930,7 +964,7 @@ def _metrics(rec: _Recorder, opm: OPM, cols: dict, t_plan: float,
     if change is not None:
         out["opm_segments"] = segments
     # where the acceleration and the jerk left the OPM in force (for the report)
-    bad_a = iw[~in_accel]
+    bad_a = aw[~in_accel]
     bad_j = jw[~in_jerk]
 
     def where(i) -> dict:
@@ -1006,6 +1040,26 @@ def _lane_change_metrics(series: dict, route_path: Path, opm: OPM, lc: dict) -> 
     return out
 
 
+def _take_records(rec: _Recorder, work: Path) -> str:
+    """The ground truth and the estimates from the nodes' own CSV records (record_file), in
+    place of what the recorder received over DDS: a subscriber in a busy process lost 5-27 %
+    of the samples, in runs of up to 2 s, with two drives side by side. Which was used."""
+    truth_f, est_f = work / TRUTH_CSV, work / ESTIMATES_CSV
+    if not (truth_f.is_file() and est_f.is_file()):
+        return "dds (no node records)"
+    tr = np.loadtxt(truth_f, delimiter=",", skiprows=1, ndmin=2)
+    es = np.loadtxt(est_f, delimiter=",", skiprows=1, ndmin=2)
+    if len(tr) < 3:
+        return "dds (node records empty)"
+    ns = np.round(tr[:, 0] * 1e9).astype(np.int64)
+    rec.truth = [(int(k), *row[1:7]) for k, row in zip(ns, tr)]
+    rec.accel = {int(k): (row[7], row[8]) for k, row in zip(ns, tr)}
+    rec.jerk = {int(k): (row[9], row[10]) for k, row in zip(ns, tr)}
+    rec.est_accel = [(row[0], row[1], row[2]) for row in es]
+    rec.est_jerk = [(row[0], row[3], row[4]) for row in es]
+    return "node records"
+
+
 def _lockstep_timeouts(sim_status: Mapping[str, str]) -> dict[str, int]:
     """mock_vehicle's count of lockstep waits that timed out, per peer."""
     return {k[len("lockstep_timeouts_"):]: int(v) for k, v in sim_status.items()
@@ -1033,7 +1087,8 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
 
     sim_time: every node on the simulated time of mock_vehicle's /clock in lockstep (the
     default); False: every node on the wall clock, the real-time drive.
-    real_time_factor: under sim_time, the most simulated seconds per wall-clock second.
+    real_time_factor: under sim_time, the most simulated seconds per wall-clock second once
+    the plan is there (until then at most STARTUP_REAL_TIME_FACTOR).
     bus: python-can interface and channel (default udp_multicast on the namespace's
     loopback); netns False runs the nodes in this process's network (the vcan0 VM).
     preference_change: (seconds of simulated time after the plan, preset name): the
@@ -1078,10 +1133,13 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                        actuator_delay_s=float(extra_delay or 0.0))
     if sim_time:
         mock_params.update(publish_clock="true", lockstep="true",
-                           real_time_factor=float(real_time_factor),
+                           real_time_factor=min(float(real_time_factor),
+                                                STARTUP_REAL_TIME_FACTOR),
                            lockstep_timeout_s=float(lockstep_timeout_s),
                            lockstep_expect="can_bridge,controller")
-    ctl_params: dict = dict(clock_params, diagnostics_period=0.2)
+    ctl_params: dict = dict(clock_params, diagnostics_period=0.2,
+                            record_file=str(work / ESTIMATES_CSV))
+    mock_params["record_file"] = str(work / TRUTH_CSV)
     if imu_noise is not None or (mass_factor is not None and mass_factor != 1.0):
         def vehicle_edits(doc):
             if imu_noise is not None:
@@ -1186,7 +1244,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                                   "preference"]
                                  + (["lane_change"] if with_lane else []),
                                  env, work, ns.exec_prefix)
-        rec = _Recorder(ns, domain_id)
+        rec = _Recorder(ns, domain_id, reliable=sim_time)
         if launcher is not None:
             launcher.wait_ready(start_timeout_s)
             say(f"[{result['name']}] the launcher has imported the nodes")
@@ -1233,6 +1291,11 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         planned = float(cols["t"][-1] - cols["t"][0])
         result["planned_time_s"] = planned
         result["nodes"] = [p.name for p in procs]
+        if sim_time and real_time_factor > STARTUP_REAL_TIME_FACTOR:
+            ok, why = rec.set_param("mock_vehicle", "real_time_factor", float(real_time_factor))
+            if not ok:
+                raise DriveError(f"mock_vehicle refused real_time_factor {real_time_factor}: "
+                                 f"{why}")
         say(f"[{result['name']}] planned {planned:.1f} s; driving")
 
         outcome = "timeout"
@@ -1321,6 +1384,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         result["trajectories"] = len(rec.trajectories)
         result["controller_mode"] = ctl.get("mode")
         result["stop_reason"] = ctl.get("stop_reason")
+        result["ground_truth_published"] = sim.get("ground_truth_published")
         result["sim_overruns"] = int(float(sim.get("overruns", "nan"))) \
             if sim.get("overruns") not in (None, "nan") else None
         if sim_time:
@@ -1350,6 +1414,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         # the nodes are done: stopped before the metrics, which then have the CPU (in the
         # vcan0 VM the metrics' imports and projections took a minute beside them)
         _stop_all(procs)
+        result["record"] = _take_records(rec, work)
         in_force = [(st, c) for _, st, c in rec.trajectories] if with_lane else None
         # (imported after the drive: the controller core imports scipy.stats and filterpy,
         # half a minute of start-up in the vcan0 VM)
