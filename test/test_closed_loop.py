@@ -63,6 +63,9 @@ def _assert_completed(res, as_planned: bool = True):
     if res["time_base"].startswith("simulated"):
         for k in ("samples_missing_accel", "samples_missing_jerk"):
             assert res[k] <= 0.01 * res["samples"], (k, res[k], res["samples"])
+        # in lockstep the bridge's frame of a slot carries the command of that instant (it
+        # waits for it): most commands go out in their own slot (it was one slot late)
+        assert float(res["bridge_tx"]["latency_p50_ms"]) == 0.0, res["bridge_tx"]
     return where
 
 

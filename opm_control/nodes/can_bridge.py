@@ -141,6 +141,8 @@ class CanBridgeNode(Node):
         self._last_send: float | None = None
         self._cmd_arrival: float | None = None            # _tick_time(), not yet sent
         self._cmd_time = -math.inf                        # _now() of the newest command
+        self._cmd_stamp = -math.inf                       # its header stamp (sim time)
+        self._cmd_period = math.nan                       # between the last two stamps
         self._commands = 0
         self._bad_commands = 0
         self._last_bad_command = ""
@@ -261,9 +263,14 @@ class CanBridgeNode(Node):
             if first:
                 self.get_logger().error(f"ignoring malformed command: {exc}")
             return
+        stamp = time_from_msg(msg.header.stamp)
         with self._lock:
             self.bridge.set_command(cmd)
             self._cmd_time = now
+            if stamp > self._cmd_stamp:
+                if self._cmd_stamp > 0.0:
+                    self._cmd_period = stamp - self._cmd_stamp
+                self._cmd_stamp = stamp
             self._commands += 1
             self._news.notify_all()
             if self._cmd_arrival is None:
@@ -429,6 +436,16 @@ class CanBridgeNode(Node):
         limit = 0.5 * self.bridge.safety.cfg.command_timeout_s
         self._await_news(lambda: self.bridge.safety.state is SafetyState.ENGAGED
                          and due - self._cmd_time >= limit, COMMAND_WAIT_S)
+        # The command of this very instant, when the controller's stamps say one is due now
+        # (its period after the last): without this the frame of the slot carried that
+        # command or the one before, as the processes happened to run, and the same drive
+        # gave jerk compliance 0.3 points apart. No deadlock: the controller's step needs
+        # only this /clock, and mock_vehicle waits for that command as well.
+        period = self._cmd_period
+        if period == period and 0.0 < period <= limit:
+            self._await_news(lambda: self.bridge.safety.state is SafetyState.ENGAGED
+                             and self._cmd_stamp + period <= due + 0.25 * self._period
+                             and due - self._cmd_stamp < limit, COMMAND_WAIT_S)
 
     def _await_news(self, waiting, timeout: float) -> None:
         """Wait (wall clock, at most timeout) while waiting() holds, evaluated under the lock
