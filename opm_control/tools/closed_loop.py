@@ -193,6 +193,14 @@ def _autogroup_nice(pid: int, nice: int) -> int | None:
         return None
 
 
+def _tail(path: Path, n: int) -> str:
+    """The last n characters of a log file ('' if it cannot be read)."""
+    try:
+        return path.read_text(errors="replace")[-n:]
+    except OSError:
+        return ""
+
+
 class _Proc:
     def __init__(self, name: str, args: list[str], env: dict, log_dir: Path,
                  priority: int | None = None, launcher: "_Launcher | None" = None):
@@ -216,10 +224,7 @@ class _Proc:
         return self.proc.poll() is None
 
     def tail(self, n: int = 2500) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
+        return _tail(self.log_path, n)
 
     def interrupt(self) -> None:
         if self.alive():
@@ -409,10 +414,7 @@ class _Launcher:
             return _Forked(self, int(self._answer(60.0, f"did not start {node}")["pid"]))
 
     def tail(self, n: int = 2500) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")[-n:]
-        except OSError:
-            return ""
+        return _tail(self.log_path, n)
 
     def close(self) -> None:
         try:

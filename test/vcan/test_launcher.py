@@ -7,22 +7,13 @@ non-zero one.
 from __future__ import annotations
 
 import os
-import time
 
 import pytest
 
 from opm_control.tools.closed_loop import _env, _Launcher, _Proc
+from rosutil import ClientNode
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(300)]
-
-
-def _wait(cond, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def test_launcher_forks_a_node_and_reports_its_end(tmp_path):
@@ -36,7 +27,8 @@ def test_launcher_forks_a_node_and_reports_its_end(tmp_path):
                                     "-p", f"state_file:={state}"], env, tmp_path,
                      launcher=launcher)
         procs.append(node)
-        _wait(lambda: "active preference" in node.tail(), 60, "the forked node to start")
+        ClientNode.wait_for(lambda: "active preference" in node.tail(), 60,
+                            "the forked node to start")
         assert node.alive()
         pid = node.proc.pid
         assert os.getsid(pid) == pid, "the node has no session of its own"
