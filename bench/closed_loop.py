@@ -11,7 +11,7 @@ as fast as the CPU allows), or with --real-time on the wall clock.
     .venv/bin/python bench/closed_loop.py --real-time  # every node on the wall clock
     .venv/bin/python bench/closed_loop.py --real-roads # the real-road set + synthetic, targets
     .venv/bin/python bench/closed_loop.py --mismatch   # the same with a car unlike its model
-    .venv/bin/python bench/closed_loop.py --record out/bench   # + each drive's figures
+    .venv/bin/python bench/closed_loop.py --record out/bench   # + each drive's figures, MCAP
 
 Default runs: the 1.3 km urban block (config/routes/urban_block.csv, open: start to end, no
 lap) and the first --rural-m (default 2000) m of the curvy rural road (rural_curvy.csv, up to
@@ -75,6 +75,7 @@ import math
 import multiprocessing
 import os
 import random
+import shutil
 import sys
 import tempfile
 import time
@@ -228,7 +229,7 @@ def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True,
             res = run_drive(route, opm, timeout_s=3600.0, work_dir=work / f"{name}.{attempt}",
                             name=name, log=log, sim_time=sim_time,
                             real_time_factor=REAL_TIME_FACTOR, node_params=node_params,
-                            preload=True, **spec)
+                            preload=True, mcap=record is not None, **spec)
         except Unsupported as exc:
             return {"name": name, "route": route_name, "supported": False, "reason": str(exc),
                     **{k: spec.get(k) for k in ("imu_noise", "mass_factor", "extra_delay")}}
@@ -245,6 +246,10 @@ def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True,
         if res.get("departed") or attempt == retries:
             if record is not None:
                 res["figures"] = figures(res, opm, record / name)
+                mcap = Path((res.get("mcap") or {}).get("file", "") or "/nonexistent")
+                if mcap.is_file():     # (the work folder may be a temporary one)
+                    (record / name).mkdir(parents=True, exist_ok=True)
+                    res["mcap"]["file"] = str(shutil.move(mcap, record / name / mcap.name))
             return res
         failed.append(str(res.get("outcome")))
         log(f"[{name}] did not leave the start ({res.get('outcome')}); again")
@@ -423,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
                          "--mismatch (default aggressive; a real road: its manifest's)")
     ap.add_argument("--record", metavar="DIR",
                     help="write each drive's figures (G-G diagram, the drive along the "
-                         "route; PNG and SVG) to DIR/<run name>/")
+                         "route; PNG and SVG) and its MCAP recording (drive.mcap: every "
+                         "topic, the CAN frames) to DIR/<run name>/")
     ap.add_argument("--retries", type=int, default=1,
                     help="times a drive that never left the start is tried again (default 1)")
     args = ap.parse_args(argv)

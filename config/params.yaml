@@ -14,6 +14,7 @@ opm_preference:
     presets_file: ""
     # Seconds between /diagnostics messages.
     diagnostics_period: 1.0
+    mcap_file: ""
 
 planner:
   ros__parameters:
@@ -72,6 +73,7 @@ planner:
     # a best-effort publisher (the node then logs the incompatible QoS). docs/architecture.md.
     sensor_reliability: best_effort
     diagnostics_period: 1.0
+    mcap_file: ""
 
 lane_change:
   ros__parameters:
@@ -120,6 +122,7 @@ lane_change:
     # a best-effort publisher (the node then logs the incompatible QoS). docs/architecture.md.
     sensor_reliability: best_effort
     diagnostics_period: 1.0
+    mcap_file: ""
 
 can_bridge:
   ros__parameters:
@@ -152,6 +155,7 @@ can_bridge:
     record_file: ""
     # Seconds between /diagnostics messages (a state change publishes at once too).
     diagnostics_period: 1.0
+    mcap_file: ""
 
 mock_vehicle:
   ros__parameters:
@@ -229,6 +233,7 @@ mock_vehicle:
     record_file: ""
     # Seconds between /diagnostics messages.
     diagnostics_period: 1.0
+    mcap_file: ""
 
 controller:
   ros__parameters:
@@ -258,3 +263,4 @@ controller:
     # a best-effort publisher (the node then logs the incompatible QoS). docs/architecture.md.
     sensor_reliability: best_effort
     diagnostics_period: 1.0
+    mcap_file: ""

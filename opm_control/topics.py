@@ -44,3 +44,8 @@ CLOCK = "/clock"                                # rosgraph_msgs/Clock (mock_vehi
 ESTIMATED_ACCEL = "/control/estimated_accel"    # geometry_msgs/AccelStamped: a_x, a_y (m/s^2)
 ESTIMATED_JERK = "/control/estimated_jerk"      # geometry_msgs/AccelStamped: j_x, j_y (m/s^3)
 ESTIMATED_ODOMETRY = "/control/estimated_odometry"  # nav_msgs/Odometry: the estimator's state
+
+# Recorded only (opm_control/ros/mcap_tap.py): the raw CAN frames can_bridge received and sent,
+# can_msgs/msg/Frame on ros2_socketcan's topic names
+RECORDED_CAN_RX = "/can/from_can_bus"
+RECORDED_CAN_TX = "/can/to_can_bus"

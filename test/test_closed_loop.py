@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from opm_control import topics
 from opm_control.opm import load_presets
 from opm_control.tools.closed_loop import (GOALS, TIMING_KEYS, Unavailable, goal_misses,
                                            run_drive, write_turn_route)
@@ -101,8 +102,9 @@ def test_passenger_changes_the_preference_during_the_drive(tmp_path):
     preference node's parameter service. The planner replans from where the car is, the car
     completes the route, inside cautious before the request and inside the OPM in force
     after it (the more lenient of the two until the new plan has taken over)."""
-    res = _drive(tmp_path, "cautious", preference_change=(5.0, "aggressive"))
+    res = _drive(tmp_path, "cautious", preference_change=(5.0, "aggressive"), mcap=True)
     where = _assert_completed(res, as_planned=False)
+    _check_recording(res)
     change = res["preference_change"]
     assert change["new_plan"], f"no new plan after the change {where}"
     assert res["trajectories"] >= 2
@@ -118,6 +120,55 @@ def test_passenger_changes_the_preference_during_the_drive(tmp_path):
     assert res["lateral_error_max_m"] <= CHANGE_LATERAL_M, (res["lateral_error_max_m"], where)
     # sportier after the change: the drive is shorter than the cautious plan said
     assert res["travel_time_s"] < res["planned_time_s"], res
+
+
+#: What a drive's MCAP must hold (issue 14): the OPM, the plan, commands, feedback, pose,
+#: estimates, ground truth, diagnostics and the CAN frames both ways.
+RECORDED_TOPICS = {
+    topics.OPM_ACTIVE: "std_msgs/msg/Float64MultiArray", topics.OPM_ACTIVE_PRESET:
+    "std_msgs/msg/String", topics.REFERENCE_PATH: "nav_msgs/msg/Path", topics.TRAJECTORY:
+    "trajectory_msgs/msg/MultiDOFJointTrajectory", topics.TRAJECTORY_PATH: "nav_msgs/msg/Path",
+    topics.CONTROL_COMMAND: "sensor_msgs/msg/JointState", topics.VEHICLE_TWIST:
+    "geometry_msgs/msg/TwistStamped", topics.VEHICLE_IMU: "sensor_msgs/msg/Imu",
+    topics.VEHICLE_STEERING: "sensor_msgs/msg/JointState", topics.VEHICLE_PEDALS:
+    "sensor_msgs/msg/JointState", topics.ODOMETRY: "nav_msgs/msg/Odometry",
+    topics.GROUND_TRUTH: "nav_msgs/msg/Odometry", topics.GROUND_TRUTH_ACCEL:
+    "geometry_msgs/msg/AccelStamped", topics.GROUND_TRUTH_JERK:
+    "geometry_msgs/msg/AccelStamped", topics.ESTIMATED_ACCEL: "geometry_msgs/msg/AccelStamped",
+    topics.ESTIMATED_JERK: "geometry_msgs/msg/AccelStamped", topics.ESTIMATED_ODOMETRY:
+    "nav_msgs/msg/Odometry", topics.DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
+    topics.CLOCK: "rosgraph_msgs/msg/Clock", topics.RECORDED_CAN_RX: "can_msgs/msg/Frame",
+    topics.RECORDED_CAN_TX: "can_msgs/msg/Frame"}
+
+
+def _csv_rows(path: Path) -> int:
+    with open(path, encoding="utf-8") as f:
+        return sum(1 for _ in f) - 1
+
+
+def _check_recording(res) -> None:
+    """The drive's drive.mcap: every topic of the stack with its type, as many ground-truth
+    and estimate messages as the nodes' own CSV records have rows, every message decodes, and
+    the drive's figures recomputed from the recording alone are the drive's."""
+    from opm_control.tools import recording
+    info = res["mcap"]
+    assert info["truncated"] == [], info
+    path = Path(info["file"])
+    s = recording.summary(path)
+    got = {t: v["type"] for t, v in s["topics"].items()}
+    assert {t: got.get(t) for t in RECORDED_TOPICS} == RECORDED_TOPICS, got
+    work = Path(res["work_dir"])
+    n = {t: v["messages"] for t, v in s["topics"].items()}
+    truth_rows = _csv_rows(work / "ground_truth.csv")
+    assert n[topics.GROUND_TRUTH] == n[topics.GROUND_TRUTH_ACCEL] == truth_rows, (n, truth_rows)
+    assert n[topics.ESTIMATED_ACCEL] == _csv_rows(work / "estimates.csv"), n
+    assert n[topics.TRAJECTORY] == res["trajectories"], (n, res["trajectories"])
+    # the bridge receives the car's six feedback messages at 50-100 Hz and sends two
+    assert n[topics.RECORDED_CAN_RX] > 5 * n[topics.RECORDED_CAN_TX] / 2 > 0, n
+    decoded = sum(1 for _ in recording.decoded(path))
+    assert decoded == s["messages"], (decoded, s["messages"])
+    diffs = recording.compare(res, recording.drive_metrics(path))
+    assert diffs == [], diffs
 
 
 def test_real_road_drive(tmp_path):

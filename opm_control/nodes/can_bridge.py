@@ -42,6 +42,7 @@ from ..can.bus import BusConfig, BusLink
 from ..opm import preset
 from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, pedals_msg, steering_msg,
                            time_from_msg, time_msg, twist_msg)
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
 from ..ros.qos import LATCHED, STREAM
@@ -63,6 +64,7 @@ DESCRIPTIONS = {
     "record_file": "CSV written at every tick (t, command_age_ms, interval_ms, engaged); "
                    "empty: none",
     "diagnostics_period": "s between /diagnostics messages",
+    "mcap_file": MCAP_FILE_DESCRIPTION,
 }
 #: Inclusive ranges of the numeric parameters (ros/params.py descriptor(); docs/nodes.md).
 RANGES = {
@@ -173,6 +175,7 @@ class CanBridgeNode(Node):
         self._pub_steer = self.create_publisher(JointState, topics.VEHICLE_STEERING, STREAM)
         self._pub_pedals = self.create_publisher(JointState, topics.VEHICLE_PEDALS, STREAM)
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        self._tap = open_tap(str(cfg["mcap_file"]), self)   # (every publisher above)
         io_group = MutuallyExclusiveCallbackGroup()
         self.create_subscription(JointState, topics.CONTROL_COMMAND, self._on_command, STREAM,
                                  callback_group=io_group)
@@ -281,6 +284,8 @@ class CanBridgeNode(Node):
         with self._lock:
             self.bridge.receive(frame, now)
             self._news.notify_all()
+        if self._tap is not None:
+            self._tap.record_frame("rx", frame, now)
 
     def _on_command(self, msg: JointState) -> None:
         now = self._now()
@@ -526,6 +531,9 @@ class CanBridgeNode(Node):
             # this process takes to publish, in simulated time)
             self._publish_feedback(imu, sas, wheels, mdps, pedals, checkers)
         self.link.send(step.frames)
+        if self._tap is not None:
+            for frame in step.frames:
+                self._tap.record_frame("tx", frame, now)
         if arrival is not None:
             latency = self._tick_time() - arrival
             with self._lock:
@@ -546,11 +554,11 @@ class CanBridgeNode(Node):
 
     def _fresh(self, kind: Kind, record, pub) -> bool:
         """A record not published yet, and someone to publish it to (building messages for
-        nobody costs the 100 Hz loop time)."""
+        nobody costs the 100 Hz loop time; with mcap_file the recording is someone)."""
         if record is None or self._published.get(kind) is record:
             return False
         self._published[kind] = record
-        return pub.get_subscription_count() > 0
+        return pub.get_subscription_count() > 0 or self._tap is not None
 
     def _publish_feedback(self, imu, sas, wheels, mdps, pedals, checkers) -> None:
         if self._fresh(Kind.IMU, imu, self._pub_imu):
@@ -573,7 +581,8 @@ class CanBridgeNode(Node):
             self._published[Kind.THROTTLE_STATUS] = throttle
             self._published[Kind.BRAKE_STATUS] = brake
             if (throttle is not None and brake is not None
-                    and self._pub_pedals.get_subscription_count() > 0):
+                    and (self._pub_pedals.get_subscription_count() > 0
+                         or self._tap is not None)):
                 stamp = max((self._stamp(checkers, k) for k in new),
                             key=lambda s: (s.sec, s.nanosec))
                 self._pub_pedals.publish(pedals_msg(throttle.throttle, brake.brake, stamp))

@@ -43,6 +43,7 @@ from ..ros.convert import (command_to_msg, estimate_accel_msg, estimate_jerk_msg
                            imu_from_msg, odometry_from_msg, opm_from_msg, pedals_from_msg,
                            steering_from_msg, time_msg, trajectory_arrays,
                            twist_from_msg)
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
 from ..ros.params import COMMON_RANGES
 from ..ros.qos import LATCHED, STREAM, sensor_qos, subscribe_sensor
@@ -64,6 +65,7 @@ DESCRIPTIONS = {
     "record_file": "CSV of the estimates at every step (t, a_x, a_y, j_x, j_y, step_us: the "
                    "step's compute time); empty: none",
     "diagnostics_period": "seconds between /diagnostics messages",
+    "mcap_file": MCAP_FILE_DESCRIPTION,
 }
 #: Inclusive ranges of the numeric parameters (ros/params.py descriptor(); docs/nodes.md).
 RANGES = {
@@ -112,6 +114,7 @@ class ControllerNode(Node):
         self._pub_odom = self.create_publisher(Odometry, topics.ESTIMATED_ODOMETRY, STREAM)
         self._world = cfg["world_frame"]
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        self._tap = open_tap(str(cfg["mcap_file"]), self)   # (every publisher above)
         self._taker = _TrajectoryTaker(self, self._on_traj)
         self.create_subscription(Float64MultiArray, topics.OPM_ACTIVE, self._on_opm, LATCHED)
         rel = cfg["sensor_reliability"]
@@ -241,7 +244,7 @@ class ControllerNode(Node):
                                              out.accel_request, stamp))
         self._pub_acc.publish(estimate_accel_msg(est, stamp, self._frame))
         self._pub_jerk.publish(estimate_jerk_msg(est, stamp, self._frame))
-        if self._pub_odom.get_subscription_count():
+        if self._pub_odom.get_subscription_count() or self._tap is not None:
             self._pub_odom.publish(estimate_odometry_msg(est, stamp, self._world, self._frame))
 
     def close(self) -> None:

@@ -33,6 +33,7 @@ from ..planning.lane_change import (CarState, LaneChangeConfig,
                                     plan_lane_change)
 from ..planning.route import Route
 from ..ros.convert import odometry_from_msg, opm_from_msg, xy_to_path
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
 from ..ros.params import COMMON_RANGES
 from ..ros.qos import LATCHED, subscribe_sensor
@@ -77,6 +78,7 @@ DESCRIPTIONS = {
     "max_offset_error": "the car must be this close to its lane's centre line to begin, m",
     "max_heading_error": "the car's heading must be this close to its lane's to begin, rad",
     "diagnostics_period": "seconds between /diagnostics messages",
+    "mcap_file": MCAP_FILE_DESCRIPTION,
 }
 #: Inclusive ranges of the numeric parameters (ros/params.py descriptor(); docs/nodes.md).
 RANGES = {
@@ -121,6 +123,7 @@ class LaneChangeNode(Node):
 
         self._pub_path = self.create_publisher(PathMsg, topics.REFERENCE_PATH, LATCHED)
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        open_tap(str(p["mcap_file"]), self)   # (every publisher above)
         self.create_subscription(Float64MultiArray, topics.OPM_ACTIVE, self._on_opm, LATCHED)
         subscribe_sensor(self, Odometry, topics.ODOMETRY, self._on_odom,
                          p["sensor_reliability"])

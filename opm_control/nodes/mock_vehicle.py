@@ -60,6 +60,7 @@ from ..can.records import Kind
 from ..paths import config_path
 from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_from_msg,
                            time_msg)
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
 from ..ros.params import defaults, descriptor
@@ -115,6 +116,7 @@ DESCRIPTIONS = {
                    "by the node; t is the stamp of /sim/ground_truth (the node's clock), "
                    "t_model the model's own time from 0; empty: none",
     "diagnostics_period": "s between /diagnostics messages",
+    "mcap_file": MCAP_FILE_DESCRIPTION,
 }
 #: Inclusive ranges of the numeric parameters (ros/params.py descriptor(); docs/nodes.md);
 #: those of WRITABLE are there.
@@ -309,6 +311,10 @@ class MockVehicleNode(Node):
         self._pub_clock = (self.create_publisher(Clock, topics.CLOCK, CLOCK_QOS)
                            if self._publish_clock else None)
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        # (the log time: the model's, which publishing /clock is the node's time)
+        self._tap = open_tap(str(cfg["mcap_file"]), self,
+                             (lambda: int(round(self.mock.t * 1e9)))
+                             if self._publish_clock else None)
         self.add_on_set_parameters_callback(self._judge)
         self.add_post_set_parameters_callback(self._applied)
 
@@ -579,15 +585,16 @@ class MockVehicleNode(Node):
                 self._record.write(f"{time_from_msg(stamp):.6f}," + ",".join(f"{v:.9g}" for v in (
                     st.x, st.y, st.yaw, st.vx, st.vy, st.yaw_rate, st.a_x, st.a_y,
                     st.j_x, st.j_y, *m.bias_at(st.t))) + f",{st.t:.6f}\n")
-            if self._pub_gt.get_subscription_count():
+            if self._pub_gt.get_subscription_count() or self._tap is not None:
                 self._pub_gt.publish(ground_truth_msg(state, stamp, self._world, self._base))
                 self._gt_published += 1
-            if self._pub_acc.get_subscription_count():
+            if self._pub_acc.get_subscription_count() or self._tap is not None:
                 self._pub_acc.publish(accel_msg(state, stamp, self._base,
                                                 (state.yaw_rate - yaw_rate) / dt))
-            if self._pub_jerk.get_subscription_count():
+            if self._pub_jerk.get_subscription_count() or self._tap is not None:
                 self._pub_jerk.publish(jerk_msg(state, stamp, self._base))
-        if pose is not None and self._pub_odom.get_subscription_count():
+        if pose is not None and (self._pub_odom.get_subscription_count()
+                                 or self._tap is not None):
             g = self._gnss
             self._pub_odom.publish(pose_msg(pose, stamp, self._world, self._base,
                                             g.position_noise_std, g.yaw_noise_std,

@@ -38,6 +38,7 @@ from ..planning.vehicle_limits import steering_limits
 from ..planning.velocity import PlannerConfig, Profile, VelocityPlanner
 from ..ros.convert import (opm_from_msg, path_to_xy, profile_to_trajectory,
                            xy_to_path)
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
 from ..ros.params import COMMON_RANGES
 from ..ros.qos import LATCHED, subscribe_sensor
@@ -84,6 +85,7 @@ DESCRIPTIONS = {
                      "CPU), so that no replan builds one or waits for one; false: build "
                      "each size when a plan first needs it",
     "diagnostics_period": "seconds between /diagnostics messages",
+    "mcap_file": MCAP_FILE_DESCRIPTION,
 }
 #: Inclusive ranges of the numeric parameters (ros/params.py descriptor(); docs/nodes.md).
 RANGES = {
@@ -154,6 +156,7 @@ class PlannerNode(Node):
                                                LATCHED)
         self._pub_path = self.create_publisher(PathMsg, topics.TRAJECTORY_PATH, LATCHED)
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        open_tap(str(cfg["mcap_file"]), self)   # (every publisher above)
         self.create_subscription(Float64MultiArray, topics.OPM_ACTIVE, self._on_opm, LATCHED)
         self.create_subscription(PathMsg, topics.REFERENCE_PATH, self._on_path, LATCHED)
         subscribe_sensor(self, Odometry, topics.ODOMETRY, self._on_odom,

@@ -23,6 +23,7 @@ from ..preference import (PRESET_KEY, Preference, RequestError, StateFileError,
                           default_state_file, expand_request, load_state,
                           resolve_request, save_state)
 from ..ros.convert import opm_to_msg
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
 from ..ros.params import COMMON_RANGES
 from ..ros.params import defaults
@@ -41,6 +42,7 @@ class PreferenceNode(Node):
                           "$ROS_HOME/opm_control/preference.yaml",
             "restore_last": "restore the last accepted preference at start-up",
             "diagnostics_period": "seconds between /diagnostics messages",
+            "mcap_file": MCAP_FILE_DESCRIPTION,
         }, section=topics.PREFERENCE_NODE, skip={PRESET_KEY},
             ranges=COMMON_RANGES)
         path = Path(cfg["presets_file"]) if cfg["presets_file"] else config_path(PRESETS_FILE)
@@ -91,6 +93,7 @@ class PreferenceNode(Node):
         self._pub_opm = self.create_publisher(Float64MultiArray, topics.OPM_ACTIVE, LATCHED)
         self._pub_name = self.create_publisher(String, topics.OPM_ACTIVE_PRESET, LATCHED)
         self._pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10)
+        open_tap(str(cfg["mcap_file"]), self)   # (every publisher above)
         self.add_pre_set_parameters_callback(self._expand)
         self.add_on_set_parameters_callback(self._judge)
         self.add_post_set_parameters_callback(self._apply)

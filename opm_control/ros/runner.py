@@ -113,6 +113,9 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None, threads: i
             close = getattr(node, "close", None)
             if callable(close):
                 close()
+            tap = getattr(node, "mcap_tap", None)      # (ros/mcap_tap.open_tap)
+            if tap is not None:
+                tap.close()
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

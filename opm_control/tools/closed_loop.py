@@ -1157,6 +1157,18 @@ def _take_records(rec: _Recorder, work: Path) -> str:
     return "node records"
 
 
+def _merge_recordings(work: Path) -> dict:
+    """The nodes' MCAP files of a drive merged into work/DRIVE_MCAP (tools/recording.py):
+    its path, the message count per topic, and the inputs that were cut short (a node
+    killed before it finished its file) or missing."""
+    from . import recording
+    inputs = sorted(p for p in work.glob("*.mcap") if p.name != recording.DRIVE_MCAP)
+    out = work / recording.DRIVE_MCAP
+    counts, truncated = recording.merge(inputs, out)
+    return {"file": str(out), "inputs": [p.name for p in inputs], "truncated": truncated,
+            "messages": sum(counts.values()), "topics": counts}
+
+
 def _timing(work: Path, t_end: float, command_timeout_s: float,
              period_s: float) -> dict:
     """The loops' timing over the engaged drive, from the nodes' own records (the same code on
@@ -1227,6 +1239,7 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
               lockstep_timeout_s: float = 1.0,
               preload: bool = False, priority: bool = True, fifo: bool | None = None,
               node_params: Mapping[str, Mapping[str, object]] | None = None,
+              mcap: bool = False,
               log: Callable[[str], None] | None = None) -> dict:
     """Drive route_file under opm (a preset name, an OPM, five values in FIELDS order or a
     mapping of them) with every node a separate process; return the metrics (module doc).
@@ -1345,6 +1358,10 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                              state_file=str(work / "preference.yaml"))
     if preset_name == "custom":
         pref_params.update(the_opm.as_dict())
+    if mcap:
+        # recorded, on the drive's time base with the others (the OPM's publication is when
+        # the recording's metrics take the change of preference)
+        pref_params.update(clock_params)
     result: dict = {"name": name or f"{route.stem}-{preset_name}", "route": route.name,
                     "opm": the_opm.as_dict(), "preset": preset_name,
                     "imu_noise": imu_noise, "mass_factor": mass_factor,
@@ -1369,9 +1386,12 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     result["netns"] = ns.name
     procs: list[_Proc] = []
     rec: _Recorder | None = None
+    rec_tap = None
     launcher: _Launcher | None = None
 
     def start(node: str, params: dict) -> _Proc:
+        if mcap:        # the node's own recording, merged into DRIVE_MCAP after the drive
+            params = dict(params, mcap_file=str(work / f"{node}.mcap"))
         ros_args = ["--ros-args"]
         for k, v in {**params, **(node_params or {}).get(node, {})}.items():
             ros_args += ["-p", f"{k}:={v if v != '' else repr('')}"]   # YAML '': empty string
@@ -1426,6 +1446,12 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                                  + (["lane_change"] if with_lane else []),
                                  env, work, ns.exec_prefix)
         rec = _Recorder(ns, domain_id, reliable=sim_time)
+        if mcap:
+            # what the bench itself publishes (the route, without the lane_change node)
+            from ..ros.mcap_tap import McapTap
+            rec_tap = McapTap(work / "bench.mcap", lambda: int(
+                (rec.sim_now() if sim_time else time.time()) * 1e9))
+            rec.run(lambda: rec_tap.tap_publisher(rec._path_pub))
         if launcher is not None:
             launcher.wait_ready(start_timeout_s)
             say(f"[{result['name']}] the launcher has imported the nodes")
@@ -1602,6 +1628,9 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         # the nodes are done: stopped before the metrics, which then have the CPU (in the
         # vcan0 VM the metrics' imports and projections took a minute beside them)
         _stop_all(procs)
+        if rec_tap is not None:
+            rec_tap.close()
+            result["mcap"] = _merge_recordings(work)
         result["record"] = _take_records(rec, work)
         in_force = [(st, c) for _, st, c in rec.trajectories] if with_lane else None
         # (imported after the drive: the controller core imports scipy.stats and filterpy,
@@ -1636,6 +1665,8 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
                                 **{f"plan_{k}": v for k, v in cols.items()})
     finally:
         _stop_all(procs)
+        if rec_tap is not None:
+            rec_tap.close()
         if launcher is not None:
             launcher.close()
         if rec is not None:

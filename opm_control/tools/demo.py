@@ -8,7 +8,9 @@
    asks for aggressive on the way. The figures are printed beside the paper's; out/demo/
    (OPM_DEMO_OUT, or --out) gets report.json (the schema of bench/closed_loop.py --json, with
    the bus and network the drive used) and the figures of tools/plots.py (matplotlib, PNG and
-   SVG): gg (the G-G diagram) and drive (speed, lateral error and jerks along the route).
+   SVG): gg (the G-G diagram) and drive (speed, lateral error and jerks along the route);
+   out/demo/drive/drive.mcap is the drive's recording (every topic and the CAN frames,
+   tools/recording.py), from which the drive's figures are recomputed as a check.
 
 Every step is checked, and the demo exits 1 naming each step that fell short (a line
 `FAIL <step>: <what was measured>`): each request's answer, the refused request leaving the
@@ -103,7 +105,7 @@ def _drive_stage(env: dict[str, str], out: Path, route: str = DRIVE_ROUTE,
     try:
         res = run_drive(route, first, preference_change=(change_at_s, then),
                         lane_change_at_s=lane_change, timeout_s=DRIVE_TIMEOUT_S,
-                        work_dir=out / "drive",
+                        work_dir=out / "drive", mcap=True,
                         name=f"urban-{first}-then-{then}", log=lambda m: print("  " + m))
     except Unavailable as exc:
         print(f"  no network for the drive: {exc}")
@@ -155,7 +157,31 @@ def _drive_stage(env: dict[str, str], out: Path, route: str = DRIVE_ROUTE,
         print(f"\n  written: {out / 'report.json'}, "
               + ", ".join(str(p.name) for p in figures) + f" (in {out}); logs and samples in "
               f"{out / 'drive'}")
-    return _report_checks("the drive", drive_checks(res, labels, lane_change is not None))
+    return _report_checks("the drive", drive_checks(res, labels, lane_change is not None)
+                          + recording_checks(res))
+
+
+def recording_checks(res: dict) -> list[tuple[str, bool, str]]:
+    """The drive's MCAP (tools/recording.py): written whole, and the drive's figures
+    recomputed from it alone are the drive's."""
+    from . import recording
+    info = res.get("mcap") or {}
+    path = Path(info.get("file", ""))
+    if not path.is_file():
+        return [("the drive's MCAP recording", False, f"no file ({info})")]
+    print(f"\n  recording: {path} ({path.stat().st_size / 1e6:.1f} MB, {info['messages']} "
+          f"messages on {len(info['topics'])} topics; `python -m opm_control.tools.recording "
+          f"info|metrics FILE`, Foxglove, ros2 bag info)", flush=True)
+    checks = [("every node's MCAP written whole", not info["truncated"],
+               f"cut short: {info['truncated'] or 'none'}")]
+    try:
+        diffs = recording.compare(res, recording.drive_metrics(path))
+    except (OSError, ValueError) as exc:
+        diffs = [f"cannot read it: {exc}"]
+    checks.append(("the drive's figures recomputed from the recording alone are the drive's",
+                   not diffs, "; ".join(diffs) or f"{len(recording.COMPARED)} figures and "
+                   "the OPM segments agree"))
+    return checks
 
 
 def drive_checks(res: dict, labels: tuple[str, ...],
