@@ -93,8 +93,8 @@ from opm_control.tools.report import (PAPER_INSIDE_PCT, PAPER_LATERAL_M,  # noqa
 from opm_control.planning.errors import PlanningError  # noqa: E402
 from opm_control.vehicle.mismatch import Mismatch  # noqa: E402
 
-EXTRA = ("outcome", "figures", "mcap", "time_base", "preset", "imu_noise", "mass_factor", "extra_delay",
-         "samples",
+EXTRA = ("outcome", "figures", "mcap", "time_base", "preset", "imu_noise", "mass_factor",
+         "extra_delay", "samples",
          "jerk_compliance_instant_pct", "accel_compliance_estimated_pct", "end_error_m",
          "max_abs_j_x", "max_abs_j_y", "sim_overruns", "sample_gaps", "samples_missing_accel",
          "samples_missing_jerk", "record", "jerk_violations",
