@@ -2,6 +2,9 @@
 
     .venv/bin/python bench/can_bridge.py [--seconds 3] [--no-real]
 
+Exits 1 when a target is missed (judge(): the targets, from can.yaml, are printed beside the
+figures, the missed ones in targets_missed).
+
 core (in-process, no ROS): the CanBridge core at 100 Hz on absolute deadlines, as the node's
 send thread runs it, with a reader thread feeding it the mock vehicle's feedback (500
 frames/s) under a lock: command-to-frame latency (a new command to its encoded frames, the
@@ -292,7 +295,75 @@ def _measure(ns, seconds: float) -> dict[str, object]:
             "bridge_state_at_end": safety.get("state"), "bridge_reason": safety.get("reason")}
 
 
-def main() -> None:
+#: Decode throughput against the feedback load the bus delivers (can.yaml's rates): at least
+#: this many times over, so that the receive path is never what falls behind.
+DECODE_HEADROOM = 10.0
+
+
+def judge(out: dict) -> tuple[dict, list[str]]:
+    """The targets (from can.yaml, the one source) and the ones missed.
+
+    - Every command reaches a frame within one send period (the core's compute part).
+    - No interval between two sends, in the core and on the bus, comes near the vehicle's
+      command timeout: the longest interval stays below the shortest `timeout_s` of the
+      command messages (the MDPS releases after it).
+    - The bus carries the steering command at its rate (within 5 %).
+    - A new command reaches the bus within the safety layer's `command_timeout_s`, end to
+      end (DDS, the bridge's tick, the bus).
+    - The receive path decodes DECODE_HEADROOM times the feedback load, valid or garbage.
+    - The bridge stays engaged."""
+    from opm_control.can import FEEDBACK_KINDS, Kind, SafetyState
+    inf = float("inf")
+    core_bridge = CanBridge.from_config(preset("road_test"),
+                                        LongitudinalMap(VehicleParams.load()))
+    codec = core_bridge.codec
+    period = 1.0 / max(codec.rate_hz(k) for k in COMMAND_KINDS)
+    timeout = min(codec.timeout_s(k) for k in COMMAND_KINDS)
+    load = sum(codec.rate_hz(k) for k in FEEDBACK_KINDS)
+    steer_hz = codec.rate_hz(Kind.STEERING_COMMAND)
+    stale = core_bridge.safety.cfg.command_timeout_s
+    targets = {"command_to_frame_p99_ms": 1e3 * period,
+               "longest_send_interval_ms": 1e3 * timeout,
+               "steer_frames_per_s": [0.95 * steer_hz, 1.05 * steer_hz],
+               "command_to_frame_end_to_end_p99_ms": 1e3 * stale,
+               "decode_frames_per_s": DECODE_HEADROOM * load, "engaged": True}
+    missed: list[str] = []
+    core = out["core"]
+    if not core["engaged"] or core["state_at_end"] != str(SafetyState.ENGAGED):
+        missed.append(f"core not engaged: {core['refused'] or core['state_at_end']}")
+    if not core["command_to_frame_ms"].get("p99", inf) <= targets["command_to_frame_p99_ms"]:
+        missed.append(f"core command_to_frame p99 {core['command_to_frame_ms'].get('p99')} ms > "
+                      f"{targets['command_to_frame_p99_ms']:g}")
+    longest = 1e3 * period + core["send_jitter_ms"].get("max", inf)
+    if not longest < targets["longest_send_interval_ms"]:
+        missed.append(f"core longest send interval {longest:.1f} ms >= the command timeout "
+                      f"{targets['longest_send_interval_ms']:g} ms")
+    for key in ("decode_feedback_frames_per_s", "decode_garbage_frames_per_s"):
+        if not core[key] >= targets["decode_frames_per_s"]:
+            missed.append(f"{key} {core[key]} < {targets['decode_frames_per_s']:g} "
+                          f"({DECODE_HEADROOM:g} x the feedback load)")
+    real = out["real_run"]
+    if "skipped" not in real:
+        if str(real.get("bridge_state_at_end")) != "engaged":
+            missed.append(f"bridge {real.get('bridge_state_at_end')}: "
+                          f"{real.get('bridge_reason')}")
+        lo, hi = targets["steer_frames_per_s"]
+        if not lo <= real["steer_frames_per_s"] <= hi:
+            missed.append(f"steer_frames_per_s {real['steer_frames_per_s']} outside "
+                          f"[{lo:g}, {hi:g}]")
+        longest = 1e3 * period + real["send_jitter_ms_on_bus"].get("max", inf)
+        if not longest < targets["longest_send_interval_ms"]:
+            missed.append(f"longest send interval on the bus {longest:.1f} ms >= the command "
+                          f"timeout {targets['longest_send_interval_ms']:g} ms")
+        e2e = real["command_to_frame_ms_end_to_end"].get("p99", inf)
+        if not e2e <= targets["command_to_frame_end_to_end_p99_ms"]:
+            missed.append(f"command_to_frame end to end p99 {e2e} ms > "
+                          f"{targets['command_to_frame_end_to_end_p99_ms']:g} "
+                          f"(command_timeout_s)")
+    return targets, missed
+
+
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="per measurement")
     ap.add_argument("--no-real", action="store_true", help="skip the two-process run")
@@ -301,8 +372,10 @@ def main() -> None:
                               "command_kinds": [str(k) for k in COMMAND_KINDS],
                               "core": core_run(args.seconds)}
     out["real_run"] = {"skipped": "--no-real"} if args.no_real else real_run(args.seconds)
+    out["targets"], out["targets_missed"] = judge(out)
     print(json.dumps(out))
+    return 1 if out["targets_missed"] else 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
