@@ -4,7 +4,8 @@
 
 For each message: frames per second decoded (valid frames, with checksum check) and
 encoded; plus random garbage frames decoded (the never-raise path) and the full receive
-path (decode + RxMonitor). A bridge receives 500 feedback frames/s (can.yaml rates).
+path (decode + RxMonitor). A bridge receives 500 feedback frames/s (can.yaml rates). Prints
+its targets (judge()) beside the figures and exits 1 when one is missed.
 """
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ def rate(fn, seconds: float) -> float:
             return n / dt
 
 
-def main() -> None:
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=0.3, help="per measurement")
     ap.add_argument("--can-yaml", default=None, help="default: config_path('can.yaml')")
@@ -77,8 +78,34 @@ def main() -> None:
         mon.feed(codec.decode_frame(frames[i % len(frames)]), i * 1e-3)
     out["receive_path_per_s"] = round(rate(rx, args.seconds))
     out["feedback_load_per_s"] = sum(codec.rate_hz(k) for k in FEEDBACK_KINDS)
+    out["targets"], out["targets_missed"] = judge(out, codec)
     print(json.dumps(out, indent=2))
+    return 1 if out["targets_missed"] else 0
+
+
+#: Throughput against what the bus needs of it (can.yaml's rates): at least this many times
+#: over, so the codec is never what falls behind on the bridge's or the mock's 10 ms slots.
+HEADROOM = 10.0
+
+
+def judge(out: dict, codec: Codec) -> tuple[dict, list[str]]:
+    """The targets and the ones missed: each message decoded and encoded at HEADROOM times
+    its own rate, the whole receive path (decode + RxMonitor) and garbage at HEADROOM times
+    the feedback load."""
+    load = out["feedback_load_per_s"]
+    targets = {"per_message_x_rate": HEADROOM, "receive_path_per_s": HEADROOM * load,
+               "garbage_decode_per_s": HEADROOM * load}
+    missed = []
+    for kind in COMMAND_KINDS + FEEDBACK_KINDS:
+        m, need = out["messages"][kind.value], HEADROOM * codec.rate_hz(kind)
+        for key in ("decode_per_s", "encode_per_s"):
+            if not m[key] >= need:
+                missed.append(f"{kind.value} {key} {m[key]} < {need:g}")
+    for key in ("receive_path_per_s", "garbage_decode_per_s"):
+        if not out[key] >= targets[key]:
+            missed.append(f"{key} {out[key]} < {targets[key]:g}")
+    return targets, missed
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -77,3 +77,32 @@ def test_each_missed_target_is_named(can_bench, path, value, says):
 def test_a_skipped_real_run_is_judged_on_the_core_alone(can_bench):
     _, missed = can_bench.judge({"core": GOOD["core"], "real_run": {"skipped": "--no-real"}})
     assert missed == []
+
+
+@pytest.fixture(scope="module")
+def codec_bench():
+    spec = importlib.util.spec_from_file_location("bench_can_codec", ROOT / "bench" /
+                                                  "can_codec.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_codec_bench_names_a_message_decoded_too_slowly(codec_bench):
+    from opm_control.can import COMMAND_KINDS, FEEDBACK_KINDS, Codec
+    from opm_control.paths import config_path
+    codec = Codec.from_config(config_path("can.yaml"))
+    fast = {k.value: {"decode_per_s": 1e5, "encode_per_s": 1e5}
+            for k in COMMAND_KINDS + FEEDBACK_KINDS}
+    out = {"messages": fast, "feedback_load_per_s": 500.0, "receive_path_per_s": 6000,
+           "garbage_decode_per_s": 1e5}
+    targets, missed = codec_bench.judge(out, codec)
+    assert missed == [] and targets["receive_path_per_s"] == pytest.approx(5000.0)
+    # a 100 Hz message decoded 900 times a second, and a receive path at 4000/s
+    slow = copy.deepcopy(out)
+    slow["messages"]["steering_angle"]["decode_per_s"] = 900
+    slow["receive_path_per_s"] = 4000
+    _, missed = codec_bench.judge(slow, codec)
+    assert len(missed) == 2, missed
+    assert missed[0].startswith("steering_angle decode_per_s 900 < 1000")
+    assert missed[1].startswith("receive_path_per_s 4000 < 5000")
