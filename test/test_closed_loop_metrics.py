@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from opm_control.opm import preset
-from opm_control.tools.closed_loop import SAMPLE_HZ, _metrics
+from opm_control.evaluation import SAMPLE_HZ, drive_metrics as _metrics
 
 OPM = preset("cautious")
 DT = 1.0 / SAMPLE_HZ
@@ -60,7 +60,7 @@ def _plan(x_end: float, t_end: float) -> dict:
 
 def _departure() -> int:
     """The first sample the judge counts as moving (closed_loop DEPART_SPEED)."""
-    from opm_control.tools.closed_loop import DEPART_SPEED
+    from opm_control.evaluation import DEPART_SPEED
     return int(np.argmax(_drive()[2] > DEPART_SPEED))
 
 
@@ -164,3 +164,31 @@ def test_timing_from_the_bridge_and_controller_records(tmp_path):
     assert out["controller_period_ms_max"] == pytest.approx(65.0, abs=0.01)
     assert out["controller_step_us_max"] == 1502.0
     assert out["bridge_ticks"] == 2791
+
+
+# -- the lane change against the OPM in force (issue 13 item 3) --------------------------------
+def test_lane_change_is_judged_against_the_opm_in_force(tmp_path):
+    """A lane change after a change of preference is held to the OPM in force at each of its
+    samples (the series' a_y_max, j_y_max), not the drive's first one."""
+    from opm_control.evaluation import lane_change_metrics
+    from opm_control.tools.closed_loop import write_turn_route
+    route = write_turn_route(tmp_path / "turn.csv")        # 60 m straight along x first
+    n = 51
+    x = np.linspace(0.0, 50.0, n)
+    series = {"i0": np.array(0), "i1": np.array(n - 1), "x": x, "y": np.zeros(n),
+              "a_y": np.full(n, 1.2), "j_y": np.full(n, 1.0), "j_y_inst": np.full(n, 1.0),
+              "e_y": np.full(n, 0.01), "speed": np.full(n, 10.0)}
+    lc = {"direction": "left", "accepted": True,
+          "message": "lane change left to lane 1: 30.0 m from s=10.0 m to s=40.0 m of the route"}
+    cautious, aggressive = preset("cautious"), preset("aggressive")
+    old = lane_change_metrics(series, route, cautious, lc)      # no limits in the series
+    k = old["samples"]                      # the samples within s 10-40 m of the route
+    assert 25 <= k <= 31 and old["a_y_inside_pct"] == 0.0
+    series.update(a_y_max=np.full(n, aggressive.a_y_max), j_y_max=np.full(n, aggressive.j_y_max))
+    now = lane_change_metrics(series, route, cautious, lc)
+    assert now["a_y_inside_pct"] == 100.0 and now["j_y_inside_pct"] == 100.0
+    assert now["a_y_max_in_force"] == aggressive.a_y_max
+    # a sample under cautious inside the span is judged against cautious
+    series["a_y_max"][20] = cautious.a_y_max
+    assert lane_change_metrics(series, route, cautious, lc)["a_y_inside_pct"] == pytest.approx(
+        100.0 * (k - 1) / k)

@@ -8,7 +8,8 @@ drive's report.json), every message in log-time order, the payloads untouched. O
 the raw CAN frames (``/can/from_can_bus``, ``/can/to_can_bus``, can_msgs/msg/Frame).
 
 ``drive_metrics`` decodes the file with mcap_ros2 (a decoder independent of rclpy: what another
-tool reads) and computes the drive's figures with closed_loop's own metrics from what it holds:
+tool reads) and computes the drive's figures with the drive's own metrics (opm_control/evaluation.py) from what
+it holds:
 the ground truth and its accelerations and jerks, the estimates, the planned trajectories, the
 OPMs the preference node published.
 
@@ -127,7 +128,7 @@ def _stamp_ns(stamp) -> int:
 
 @dataclass
 class DriveData:
-    """What closed_loop._metrics reads of a drive (its recorder's fields), from an MCAP."""
+    """What evaluation.drive_metrics reads of a drive (its recorder's fields), from an MCAP."""
     truth: list = field(default_factory=list)       # (stamp ns, x, y, yaw, vx, vy, r)
     accel: dict = field(default_factory=dict)       # stamp ns -> (a_x, a_y)
     jerk: dict = field(default_factory=dict)
@@ -169,13 +170,14 @@ def read_drive(path: Path) -> DriveData:
 
 
 def drive_metrics(path: Path, speed_scale: float | None = None) -> dict:
-    """The drive's figures (closed_loop._metrics) from its MCAP alone: the OPM the drive began
+    """The drive's figures (evaluation.drive_metrics) from its MCAP alone: the OPM the drive began
     with and a change of preference from the OPMs published on /opm/active (the request's
     time: the new OPM's publication), the plan from the first trajectory, with a lane change
     (a second reference path) the trajectory in force at each sample."""
     from ..control.config import ControllerConfig
+    from ..evaluation import drive_metrics as metrics_of
     from ..opm import OPM
-    from .closed_loop import _config, _metrics
+    from .closed_loop import _config
     d = read_drive(path)
     if not d.trajectories:
         raise ValueError(f"{path}: no {topics.TRAJECTORY} in the recording")
@@ -194,7 +196,7 @@ def drive_metrics(path: Path, speed_scale: float | None = None) -> dict:
         if after:       # the new plan: its publication is its arrival
             change["arrival"], change["stamp"], change["cols"] = after[0]
     in_force = [(st, c) for _, st, c in d.trajectories] if d.paths > 1 else None
-    out = _metrics(d, first, cols, t_plan, change, speed_scale, in_force=in_force)
+    out = metrics_of(d, first, cols, t_plan, change, speed_scale, in_force=in_force)
     out.pop("_series", None)
     return out
 
