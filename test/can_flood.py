@@ -242,7 +242,8 @@ def flood_main(argv: list[str]) -> int:
     frames = [random_frame(rng, codec, 0.0, wrong) for _ in range(4096)]
     msgs = [can.Message(arbitration_id=f.arbitration_id, is_extended_id=False, data=f.data)
             for f in frames]
-    bus = can.Bus(interface=interface, channel=channel)
+    from opm_control.can.bus import open_python_can     # (udp_loopback is opm_control's)
+    bus = open_python_can(interface=interface, channel=channel)
     sent, t_start = 0, time.monotonic()
     while time.monotonic() - t_start < seconds:
         due = t_start + sent / rate

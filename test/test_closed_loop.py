@@ -16,6 +16,7 @@ localhost (opm_control/tools/network.py). Run with -s for the figures.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -228,9 +229,13 @@ def test_real_time_drive(tmp_path):
         assert res.get(k) is not None, (k, res)
     assert res["command_deadline_misses"] == GOALS["command_deadline_misses"], where
     assert res["command_age_ms_max"] < res["command_deadline_ms"], where
-    # the loops ran SCHED_FIFO (the figures above are theirs)
-    assert res["scheduling"]["can_bridge"].startswith("fifo"), res["scheduling"]
+    # as root the loops ran SCHED_FIFO (the figures above are theirs); an ordinary user may
+    # not raise them (closed_loop: all nodes alike then), and the goals above held without
     assert res["scheduling"]["planner"].startswith("other"), res["scheduling"]
+    if os.geteuid() == 0:
+        assert res["scheduling"]["can_bridge"].startswith("fifo"), res["scheduling"]
+    else:
+        assert res["scheduling"]["can_bridge"].startswith("other"), res["scheduling"]
 
 
 def _left_behind(res: dict) -> list[str]:
