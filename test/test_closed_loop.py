@@ -160,9 +160,13 @@ def _check_recording(res) -> None:
     assert {t: got.get(t) for t in RECORDED_TOPICS} == RECORDED_TOPICS, got
     work = Path(res["work_dir"])
     n = {t: v["messages"] for t, v in s["topics"].items()}
+    # a node writes its CSV row just before it publishes: the stop (SIGINT, which interrupts
+    # the callback) may fall between the two, leaving one row more than messages, never less
     truth_rows = _csv_rows(work / "ground_truth.csv")
-    assert n[topics.GROUND_TRUTH] == n[topics.GROUND_TRUTH_ACCEL] == truth_rows, (n, truth_rows)
-    assert n[topics.ESTIMATED_ACCEL] == _csv_rows(work / "estimates.csv"), n
+    assert n[topics.GROUND_TRUTH] == n[topics.GROUND_TRUTH_ACCEL], n
+    assert 0 <= truth_rows - n[topics.GROUND_TRUTH] <= 1, (n, truth_rows)
+    est_rows = _csv_rows(work / "estimates.csv")
+    assert 0 <= est_rows - n[topics.ESTIMATED_ACCEL] <= 1, (n, est_rows)
     assert n[topics.TRAJECTORY] == res["trajectories"], (n, res["trajectories"])
     # the bridge receives the car's six feedback messages at 50-100 Hz and sends two
     assert n[topics.RECORDED_CAN_RX] > 5 * n[topics.RECORDED_CAN_TX] / 2 > 0, n
