@@ -334,10 +334,14 @@ def judge(out: dict) -> tuple[dict, list[str]]:
     if not core["command_to_frame_ms"].get("p99", inf) <= targets["command_to_frame_p99_ms"]:
         missed.append(f"core command_to_frame p99 {core['command_to_frame_ms'].get('p99')} ms > "
                       f"{targets['command_to_frame_p99_ms']:g}")
-    longest = 1e3 * period + core["send_jitter_ms"].get("max", inf)
-    if not longest < targets["longest_send_interval_ms"]:
-        missed.append(f"core longest send interval {longest:.1f} ms >= the command timeout "
-                      f"{targets['longest_send_interval_ms']:g} ms")
+
+    def interval(where: str, jitter_ms: dict) -> None:
+        """The longest send interval (a period plus the worst jitter) against the timeout."""
+        longest = 1e3 * period + jitter_ms.get("max", inf)
+        if not longest < targets["longest_send_interval_ms"]:
+            missed.append(f"{where} {longest:.1f} ms >= the command timeout "
+                          f"{targets['longest_send_interval_ms']:g} ms")
+    interval("core longest send interval", core["send_jitter_ms"])
     for key in ("decode_feedback_frames_per_s", "decode_garbage_frames_per_s"):
         if not core[key] >= targets["decode_frames_per_s"]:
             missed.append(f"{key} {core[key]} < {targets['decode_frames_per_s']:g} "
@@ -351,10 +355,7 @@ def judge(out: dict) -> tuple[dict, list[str]]:
         if not lo <= real["steer_frames_per_s"] <= hi:
             missed.append(f"steer_frames_per_s {real['steer_frames_per_s']} outside "
                           f"[{lo:g}, {hi:g}]")
-        longest = 1e3 * period + real["send_jitter_ms_on_bus"].get("max", inf)
-        if not longest < targets["longest_send_interval_ms"]:
-            missed.append(f"longest send interval on the bus {longest:.1f} ms >= the command "
-                          f"timeout {targets['longest_send_interval_ms']:g} ms")
+        interval("longest send interval on the bus", real["send_jitter_ms_on_bus"])
         e2e = real["command_to_frame_ms_end_to_end"].get("p99", inf)
         if not e2e <= targets["command_to_frame_end_to_end_p99_ms"]:
             missed.append(f"command_to_frame end to end p99 {e2e} ms > "

@@ -11,13 +11,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def can_bench():
-    spec = importlib.util.spec_from_file_location("bench_can_bridge", ROOT / "bench" /
-                                                  "can_bridge.py")
+def _bench(name: str):
+    """bench/<name>.py as a module (the benches are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "bench" /
+                                                  f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+@pytest.fixture(scope="module")
+def can_bench():
+    return _bench("can_bridge")
 
 
 #: Figures as the bench printed them on this machine (bench/results/can_bridge.json).
@@ -81,11 +86,7 @@ def test_a_skipped_real_run_is_judged_on_the_core_alone(can_bench):
 
 @pytest.fixture(scope="module")
 def codec_bench():
-    spec = importlib.util.spec_from_file_location("bench_can_codec", ROOT / "bench" /
-                                                  "can_codec.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return _bench("can_codec")
 
 
 def test_codec_bench_names_a_message_decoded_too_slowly(codec_bench):

@@ -42,7 +42,7 @@ from ..can.bus import BusConfig, BusLink
 from ..opm import preset
 from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, pedals_msg, steering_msg,
                            time_from_msg, time_msg, twist_msg)
-from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap, wanted
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
 from ..ros.qos import LATCHED, STREAM
@@ -558,7 +558,7 @@ class CanBridgeNode(Node):
         if record is None or self._published.get(kind) is record:
             return False
         self._published[kind] = record
-        return pub.get_subscription_count() > 0 or self._tap is not None
+        return wanted(pub, self._tap)
 
     def _publish_feedback(self, imu, sas, wheels, mdps, pedals, checkers) -> None:
         if self._fresh(Kind.IMU, imu, self._pub_imu):
@@ -581,8 +581,7 @@ class CanBridgeNode(Node):
             self._published[Kind.THROTTLE_STATUS] = throttle
             self._published[Kind.BRAKE_STATUS] = brake
             if (throttle is not None and brake is not None
-                    and (self._pub_pedals.get_subscription_count() > 0
-                         or self._tap is not None)):
+                    and wanted(self._pub_pedals, self._tap)):
                 stamp = max((self._stamp(checkers, k) for k in new),
                             key=lambda s: (s.sec, s.nanosec))
                 self._pub_pedals.publish(pedals_msg(throttle.throttle, brake.brake, stamp))

@@ -43,7 +43,7 @@ from ..ros.convert import (command_to_msg, estimate_accel_msg, estimate_jerk_msg
                            imu_from_msg, odometry_from_msg, opm_from_msg, pedals_from_msg,
                            steering_from_msg, time_msg, trajectory_arrays,
                            twist_from_msg)
-from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap, wanted
 from ..ros.params import declare as declare_from_config
 from ..ros.params import COMMON_RANGES
 from ..ros.qos import LATCHED, STREAM, sensor_qos, subscribe_sensor
@@ -244,7 +244,7 @@ class ControllerNode(Node):
                                              out.accel_request, stamp))
         self._pub_acc.publish(estimate_accel_msg(est, stamp, self._frame))
         self._pub_jerk.publish(estimate_jerk_msg(est, stamp, self._frame))
-        if self._pub_odom.get_subscription_count() or self._tap is not None:
+        if wanted(self._pub_odom, self._tap):
             self._pub_odom.publish(estimate_odometry_msg(est, stamp, self._world, self._frame))
 
     def close(self) -> None:

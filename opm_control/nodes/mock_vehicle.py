@@ -60,7 +60,7 @@ from ..can.records import Kind
 from ..paths import config_path
 from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_from_msg,
                            time_msg)
-from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
+from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap, wanted
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
 from ..ros.params import defaults, descriptor
@@ -585,16 +585,15 @@ class MockVehicleNode(Node):
                 self._record.write(f"{time_from_msg(stamp):.6f}," + ",".join(f"{v:.9g}" for v in (
                     st.x, st.y, st.yaw, st.vx, st.vy, st.yaw_rate, st.a_x, st.a_y,
                     st.j_x, st.j_y, *m.bias_at(st.t))) + f",{st.t:.6f}\n")
-            if self._pub_gt.get_subscription_count() or self._tap is not None:
+            if wanted(self._pub_gt, self._tap):
                 self._pub_gt.publish(ground_truth_msg(state, stamp, self._world, self._base))
                 self._gt_published += 1
-            if self._pub_acc.get_subscription_count() or self._tap is not None:
+            if wanted(self._pub_acc, self._tap):
                 self._pub_acc.publish(accel_msg(state, stamp, self._base,
                                                 (state.yaw_rate - yaw_rate) / dt))
-            if self._pub_jerk.get_subscription_count() or self._tap is not None:
+            if wanted(self._pub_jerk, self._tap):
                 self._pub_jerk.publish(jerk_msg(state, stamp, self._base))
-        if pose is not None and (self._pub_odom.get_subscription_count()
-                                 or self._tap is not None):
+        if pose is not None and wanted(self._pub_odom, self._tap):
             g = self._gnss
             self._pub_odom.publish(pose_msg(pose, stamp, self._world, self._base,
                                             g.position_noise_std, g.yaw_noise_std,

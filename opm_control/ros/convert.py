@@ -161,6 +161,11 @@ def time_from_msg(stamp: Time) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+def time_ns_from_msg(stamp: Time) -> int:
+    """A stamp as integer nanoseconds (exact: the closed loop's key of a sample)."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def command_to_msg(steering_angle: float, throttle: float, brake: float,
                    accel: float | None = None, stamp: Time | None = None) -> JointState:
     msg = JointState()

@@ -247,6 +247,12 @@ class McapTap:
                     self.failures += 1
 
 
+def wanted(pub, tap: McapTap | None) -> bool:
+    """Whether a message a node builds only on demand is worth building: someone subscribes
+    to pub, or the node's recording takes it."""
+    return tap is not None or pub.get_subscription_count() > 0
+
+
 def open_tap(path: str, node, now_ns: Callable[[], int] | None = None) -> McapTap | None:
     """The node's MCAP tap on every publisher it has (McapTap); None for an empty path.
     now_ns: the log time (default: the node's clock, simulated time under use_sim_time)."""

@@ -560,7 +560,8 @@ class _Recorder:
         from nav_msgs.msg import Path as PathMsg
         from trajectory_msgs.msg import MultiDOFJointTrajectory
 
-        from ..ros.convert import quaternion_to_yaw, time_from_msg, trajectory_arrays
+        from ..ros.convert import (quaternion_to_yaw, time_from_msg,
+                                   time_ns_from_msg as ns_of, trajectory_arrays)
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
         from ..ros.qos import LATCHED
@@ -576,9 +577,6 @@ class _Recorder:
                              reliability=ReliabilityPolicy.RELIABLE if self.reliable
                              else ReliabilityPolicy.BEST_EFFORT)
         n = self.node
-
-        def ns_of(stamp) -> int:
-            return stamp.sec * 1_000_000_000 + stamp.nanosec
 
         def on_traj(msg):
             try:

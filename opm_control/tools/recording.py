@@ -122,10 +122,6 @@ def decoded(path: Path, only: Iterable[str] | None = None) -> Iterator[tuple[str
             yield channel.topic, message.log_time, msg
 
 
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 @dataclass
 class DriveData:
     """What evaluation.drive_metrics reads of a drive (its recorder's fields), from an MCAP."""
@@ -142,7 +138,8 @@ class DriveData:
 
 def read_drive(path: Path) -> DriveData:
     # (the converters read attributes only: mcap_ros2's decoded messages do as rclpy's)
-    from ..ros.convert import quaternion_to_yaw as _yaw, trajectory_arrays
+    from ..ros.convert import (quaternion_to_yaw as _yaw, time_from_msg,
+                               time_ns_from_msg as _stamp_ns, trajectory_arrays)
     d = DriveData()
     wanted = (topics.GROUND_TRUTH, topics.GROUND_TRUTH_ACCEL, topics.GROUND_TRUTH_JERK,
               topics.ESTIMATED_ACCEL, topics.ESTIMATED_JERK, topics.TRAJECTORY,
@@ -157,10 +154,10 @@ def read_drive(path: Path) -> DriveData:
             table[_stamp_ns(m.header.stamp)] = (m.accel.linear.x, m.accel.linear.y)
         elif topic in (topics.ESTIMATED_ACCEL, topics.ESTIMATED_JERK):
             table = d.est_accel if topic == topics.ESTIMATED_ACCEL else d.est_jerk
-            table.append((_stamp_ns(m.header.stamp) * 1e-9, m.accel.linear.x,
+            table.append((time_from_msg(m.header.stamp), m.accel.linear.x,
                           m.accel.linear.y))
         elif topic == topics.TRAJECTORY:
-            d.trajectories.append((log_ns * 1e-9, _stamp_ns(m.header.stamp) * 1e-9,
+            d.trajectories.append((log_ns * 1e-9, time_from_msg(m.header.stamp),
                                    trajectory_arrays(m)))
         elif topic == topics.OPM_ACTIVE:
             d.opms.append((log_ns * 1e-9, [float(v) for v in m.data]))
