@@ -43,8 +43,11 @@ lateral:                           # two-degree-of-freedom LQR with curvature pr
   # Feedback on measured minus expected state: gentle (it sees the estimator's noise).
   q: [20.0, 1.0, 200.0, 1.0, 0.0]
   r: 2000.0
-  # Feed-forward: the preview law of this stiff design, run on the nominal model.
-  q_ff: [1000.0, 10.0, 1000.0, 1.0, 0.0]
+  # Feed-forward: the preview law of this stiff design, run on the nominal model. e_y 20000
+  # (was 1000): the preview no longer plans centimetres of error through slow S-bends (the
+  # model's own e_y reached -3.7 cm at 2.5 m/s on adlershof_lanes); it sees no noise
+  # (docs/controller.md, "Slow S-bends").
+  q_ff: [20000.0, 10.0, 1000.0, 1.0, 0.0]
   r_ff: 1000.0
   # Below r_ff_weight_speed_mps r_ff follows the steady yaw gain too: r_ff(v) = r_ff
   # (min(G(v), G(r_ff_weight_speed_mps)) / G(r_ff_weight_speed_mps))^r_ff_weight_exponent,
@@ -83,8 +86,12 @@ lateral:                           # two-degree-of-freedom LQR with curvature pr
   feedback_filter_s: 0.2           # s
   # The feedback's weight r follows the steady yaw gain G(v) = v^2 / (L + K v^2):
   # r(v) = r (G(v) / G(weight_speed_mps))^weight_exponent; 0: one weight for all speeds.
+  # Below weight_low_speed_mps it falls by a further (G(v) / G(weight_low_speed_mps))^
+  # weight_low_exponent (docs/controller.md, "Slow S-bends"); 0: no further fall.
   weight_exponent: 1.0             # -
   weight_speed_mps: 13.0           # m/s, where r(v) = r
+  weight_low_exponent: 1.0         # -
+  weight_low_speed_mps: 4.0        # m/s
   # A car unlike its model (docs/controller.md, "A car unlike its model"). Understeer: the
   # linear bicycle needs delta = L r / v + K a_y + J dr/dt (J = I_z / L (1/C_f + 1/C_r));
   # the measured angle minus the nominal model's is regressed on (a_y, dr/dt) for (dK, dJ)

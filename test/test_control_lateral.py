@@ -1,6 +1,7 @@
 """Lateral control law on the vehicle model (in-process, true state): steady cornering, the
 LQR design, a straight line with an offset, constant radius, an S-curve, the limits."""
 import math
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -158,3 +159,24 @@ def test_pose_noise_reaches_the_front_tyres_filtered(v):
     assert np.sqrt(np.mean(direct ** 2)) < 0.2
     assert np.abs(direct).max() < 0.6
     assert np.all(lat.poles < 1.0)
+
+
+def test_feedback_stiffer_only_below_the_low_speed_knee():
+    """The slow S-bends of real roads (2-3.5 m/s) need a stiffer feedback than the one
+    weight law r(v) ~ G(v) gives, but from weight_low_speed_mps on the pose noise it passes is
+    lateral jerk (the test above): below the knee the feedback's e_y gain is larger than
+    without the further fall, from the knee on it is the same gain."""
+    c = cfg().lateral
+    assert c.r_low_exponent > 0.0
+    p = BicycleParams.from_vehicle(vp())
+    knee = LateralController(p, c, cfg().dt)
+    plain = LateralController(p, replace(c, r_low_exponent=0.0), cfg().dt)
+    ratio = []
+    for v in (3.5, 3.0, 2.5, 2.0):
+        k = int(np.argmin(np.abs(knee.v_grid - v)))
+        ratio.append(knee.K[k][0] / plain.K[k][0])
+        assert knee.poles[k] < 1.0
+    assert ratio[0] > 1.1 and np.all(np.diff(ratio) > 0.1), ratio   # stiffer as v falls
+    for v in (c.r_low_speed, 6.0, 13.0, 20.0):
+        k = int(np.argmin(np.abs(knee.v_grid - v)))
+        assert knee.K[k] == pytest.approx(plain.K[k], rel=1e-9), v

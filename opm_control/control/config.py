@@ -93,6 +93,8 @@ class ControllerConfig:
             fb_filter_s=_num(lat, "feedback_filter_s", "lateral", nonneg=True),
             r_exponent=_num(lat, "weight_exponent", "lateral"),
             r_speed=_num(lat, "weight_speed_mps", "lateral", positive=True),
+            r_low_exponent=_num(lat, "weight_low_exponent", "lateral"),
+            r_low_speed=_num(lat, "weight_low_speed_mps", "lateral", positive=True),
             adapt_understeer=bool(lat.get("adapt_understeer", True)),
             understeer_memory_s=_num(lat, "understeer_memory_s", "lateral", positive=True),
             understeer_min_speed=_num(lat, "understeer_min_speed_mps", "lateral",

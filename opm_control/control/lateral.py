@@ -146,7 +146,7 @@ class LateralConfig:
     q: tuple[float, float, float, float, float] = (20.0, 1.0, 200.0, 1.0, 0.0)
     r: float = 2000.0
     # feed-forward design (the LQ-preview law run on the nominal model): high gain, exact
-    q_ff: tuple[float, float, float, float, float] = (1000.0, 10.0, 1000.0, 1.0, 0.0)
+    q_ff: tuple[float, float, float, float, float] = (20000.0, 10.0, 1000.0, 1.0, 0.0)
     r_ff: float = 1000.0
     # The feed-forward design's control weight follows G(v) below r_ff_speed: r_ff(v) =
     # r_ff (min(G(v), G(r_ff_speed)) / G(r_ff_speed))^r_ff_exponent. 0: one weight for all.
@@ -177,9 +177,14 @@ class LateralConfig:
     # makes, r(v) = r (G(v) / G(r_speed))^r_exponent, G(v) = v^2 / (L + K v^2) the steady
     # yaw gain (m/s^2 per rad): the same correction costs the passenger 6x more a_y at
     # 13 m/s than at 5 m/s, so the loop may be stiffer at low speed than at high speed.
-    # 0: one weight for all speeds.
+    # 0: one weight for all speeds. Below r_low_speed the weight falls faster, by a further
+    # (G(v) / G(r_low_speed))^r_low_exponent: the slow S-bends of real roads (2-3.5 m/s) need
+    # the stiffer loop, while from r_low_speed on the pose noise it would pass is lateral jerk
+    # (docs/controller.md, "Slow S-bends"). 0: no further fall.
     r_exponent: float = 1.0
     r_speed: float = 13.0
+    r_low_exponent: float = 1.0
+    r_low_speed: float = 4.0
     # Online understeer (LateralController.adapt): the measured road-wheel angle minus the
     # nominal bicycle's, delta = L r / v + K a_y + J dr/dt, regressed on (a_y, dr/dt) for
     # (dK, dJ) by recursive least squares; added to the steady-state angle the law regulates
@@ -281,8 +286,7 @@ class LateralController:
         Af[n, n] = a
         Bf = np.concatenate([(1.0 - a) * Bd, [1.0 - a]])
         K, _, _ = _lqr(Af, Bf, np.concatenate([np.asarray(self.cfg.q, float), z, [0.0]]),
-                       self.cfg.r * (self._yaw_gain(v) / self._yaw_gain(self.cfg.r_speed))
-                       ** self.cfg.r_exponent)
+                       self.feedback_weight(v))
         g_ff = self._yaw_gain(self.cfg.r_ff_speed)
         Kff, P, S = _lqr(Ad, Bd, np.concatenate([np.asarray(self.cfg.q_ff, float), z]),
                          self.cfg.r_ff * (min(self._yaw_gain(v), g_ff) / g_ff)
@@ -297,6 +301,13 @@ class LateralController:
             vec = AclT @ vec
         self.K[k], self.Kff[k], self.Kd[k] = K, Kff, kd
         self.Ad[k], self.Bd[k], self.G[k] = Ad, Bd, G
+
+    def feedback_weight(self, v: float) -> float:
+        """The feedback's control weight r(v) at speed v (LateralConfig.r_exponent)."""
+        c, g = self.cfg, self._yaw_gain(v)
+        g_low = self._yaw_gain(c.r_low_speed)
+        return (c.r * (g / self._yaw_gain(c.r_speed)) ** c.r_exponent
+                * (min(g, g_low) / g_low) ** c.r_low_exponent)
 
     def _yaw_gain(self, v: float) -> float:
         """Steady-state lateral acceleration per road-wheel angle, v^2 / (L + K v^2)."""
