@@ -273,6 +273,21 @@ def test_failed_solve_raises_not_garbage(s_curve):
     assert e.value.reason == "solver" and "failed" in str(e.value)
 
 
+def test_solve_time_is_bounded_in_cpu_time_not_wall_time(s_curve):
+    """A loaded host stretches the wall time of a solve, not its CPU time: the limit that
+    fails a window is IPOPT's max_cpu_time, so the same plan succeeds idle and loaded. A
+    limit below what the solve needs fails it, by name."""
+    c = PlannerConfig()
+    assert c.ipopt_options()["max_cpu_time"] == c.max_cpu_time
+    assert c.max_wall_time > 10 * c.max_cpu_time                # only a backstop
+    starved = VelocityPlanner(PlannerConfig(max_cpu_time=1e-6))
+    with pytest.raises(PlanningError, match="CpuTime") as e:
+        starved.plan(s_curve, preset("cautious"))
+    assert e.value.reason == "solver"
+    with pytest.raises(PlanningError, match="max_cpu_time must be a positive number"):
+        VelocityPlanner(PlannerConfig(max_cpu_time=0.0))
+
+
 def test_bad_config():
     with pytest.raises(PlanningError, match="config"):
         VelocityPlanner(PlannerConfig(ds=0.0))

@@ -86,7 +86,10 @@ class PlannerConfig:
         where a limit is exceeded by more than refine_trigger (relative) the grid there is
         made one sample fine and the window solved again, at most max_refinements times.
     tol, acceptable_tol, max_iter, linear_solver, mu_strategy: IPOPT options.
-    max_wall_time: IPOPT wall-time limit per window (s).
+    max_cpu_time: IPOPT CPU-time limit per window (s): the same solves succeed on a loaded
+        host as on an idle one (a 10 s wall-time limit failed the last window of a real road
+        whose whole cold plan takes 0.9 s of CPU, with a dozen busy processes on two cores).
+    max_wall_time: IPOPT wall-time limit per window (s), a backstop behind max_cpu_time.
     verify: re-measure the profile independently (check.py) and raise PlanningError if a
         limit is exceeded by more than verify_tolerance_pct.
     steering: the car's steering (planning/vehicle_limits.SteeringLimits): the plan keeps the
@@ -117,7 +120,8 @@ class PlannerConfig:
     max_iter: int = 300
     linear_solver: str = "mumps"
     mu_strategy: str = "adaptive"
-    max_wall_time: float = 10.0
+    max_cpu_time: float = 10.0
+    max_wall_time: float = 120.0
     ease_samples: int = 6
     ease_jerk: float = 0.03
     jerk_zone_accel: float = 0.25
@@ -130,7 +134,7 @@ class PlannerConfig:
 
     def validate(self) -> None:
         for name in ("ds", "v_max", "h_max", "accuracy", "overlap_factor", "tol",
-                     "acceptable_tol", "max_wall_time"):
+                     "acceptable_tol", "max_cpu_time", "max_wall_time"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise PlanningError(f"config: {name} must be a positive number, got {val!r}",
@@ -154,7 +158,8 @@ class PlannerConfig:
                 "mu_oracle": "loqo", "min_refinement_steps": 0,
                 "acceptable_tol": self.acceptable_tol, "acceptable_iter": 5,
                 "max_iter": self.max_iter, "linear_solver": self.linear_solver,
-                "mu_strategy": self.mu_strategy, "max_wall_time": self.max_wall_time,
+                "mu_strategy": self.mu_strategy, "max_cpu_time": self.max_cpu_time,
+                "max_wall_time": self.max_wall_time,
                 # MUMPS without its (costly, here unneeded) row/column scalings
                 "mumps_permuting_scaling": 0, "mumps_scaling": 0}
 
