@@ -114,18 +114,24 @@ class Node:
 
 def judge(result: dict) -> tuple[dict, list[str]]:
     """The targets of an answer (printed beside the figures) and the ones missed: every
-    request answered; each answer within the planner's replan_lookahead_s (params.yaml), or a
-    stitched replan arrives after the car has passed its start; no failed plan; no lane
-    change planned with the car already in the manoeuvre."""
+    request answered (a lane change the lane_change node refuses with its reason, e.g. in a
+    turn, is answered: it asks the planner for nothing); at least one lane change planned;
+    each answer within the planner's replan_lookahead_s (params.yaml), or a stitched replan
+    arrives after the car has passed its start; no failed plan; no lane change planned with
+    the car already in the manoeuvre."""
     from opm_control.ros.params import defaults
     lookahead = float(defaults("planner")["replan_lookahead_s"])
-    targets = {"unanswered": 0, "e2e_max_s": lookahead, "failures": 0, "late_lane_plans": 0}
+    targets = {"unanswered": 0, "lane_changes_planned_min": 1, "e2e_max_s": lookahead,
+               "failures": 0, "late_lane_plans": 0}
     rows = result["requests"]
     worst = result["summary"]["all"].get("e2e_s", {}).get("max", float("inf"))
     missed = []
-    unanswered = sum(1 for r in rows if "e2e_s" not in r)
+    unanswered = sum(1 for r in rows if "e2e_s" not in r and not r.get("refused"))
     if not rows or unanswered:
         missed.append(f"unanswered {unanswered} of {len(rows)} requests")
+    lanes = sum(1 for r in rows if r.get("kind") == "lane" and "e2e_s" in r)
+    if lanes < 1:
+        missed.append("lane_changes_planned 0 < 1: every lane change was refused or lost")
     if not worst <= lookahead:
         missed.append(f"e2e_max_s {worst} > {lookahead} (replan_lookahead_s)")
     if result.get("failures") is None:
@@ -331,7 +337,10 @@ def main() -> int:
                 wait_for(fut.done, 20)
                 res = fut.result()
                 if res is None or not res.success:
-                    row["refused"] = res.message if res is not None else "no answer"
+                    if res is None:
+                        row["no_answer"] = True        # the service call timed out
+                    else:
+                        row["refused"] = res.message or "refused without a reason"
                     result["requests"].append(row)
                     kind = "opm"
                     time.sleep(0.5)

@@ -107,3 +107,24 @@ def test_codec_bench_names_a_message_decoded_too_slowly(codec_bench):
     assert len(missed) == 2, missed
     assert missed[0].startswith("steering_angle decode_per_s 900 < 1000")
     assert missed[1].startswith("receive_path_per_s 4000 < 5000")
+
+
+def test_latency_bench_counts_a_refused_lane_change_as_answered():
+    """The lane_change node refuses a change in a turn with its reason: an answer that asks
+    the planner for nothing. A request with no answer at all, or a run whose every lane
+    change was refused, misses a target."""
+    bench = _bench("planner_latency")
+    rows = [{"kind": "opm", "e2e_s": 0.25}, {"kind": "lane", "e2e_s": 0.42},
+            {"kind": "lane", "refused": "opm: no manoeuvre of 75-296 m stays inside the OPM"}]
+    result = {"requests": rows, "failures": "0",
+              "summary": {"all": {"e2e_s": {"max": 0.42}}, "late_lane_plans": 0}}
+    _, missed = bench.judge(result)
+    assert missed == []
+    lost = copy.deepcopy(result)
+    lost["requests"].append({"kind": "lane", "no_answer": True})
+    _, missed = bench.judge(lost)
+    assert missed == ["unanswered 1 of 4 requests"]
+    refused = copy.deepcopy(result)
+    refused["requests"][1] = {"kind": "lane", "refused": "in_progress"}
+    _, missed = bench.judge(refused)
+    assert len(missed) == 1 and missed[0].startswith("lane_changes_planned 0 < 1")
