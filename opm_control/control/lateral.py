@@ -287,10 +287,9 @@ class LateralController:
         Bf = np.concatenate([(1.0 - a) * Bd, [1.0 - a]])
         K, _, _ = _lqr(Af, Bf, np.concatenate([np.asarray(self.cfg.q, float), z, [0.0]]),
                        self.feedback_weight(v))
-        g_ff = self._yaw_gain(self.cfg.r_ff_speed)
         Kff, P, S = _lqr(Ad, Bd, np.concatenate([np.asarray(self.cfg.q_ff, float), z]),
-                         self.cfg.r_ff * (min(self._yaw_gain(v), g_ff) / g_ff)
-                         ** self.cfg.r_ff_exponent)
+                         self.cfg.r_ff * self._below(v, self.cfg.r_ff_speed,
+                                                     self.cfg.r_ff_exponent))
         Acl = Ad - np.outer(Bd, Kff)
         self.poles[k] = float(np.max(np.abs(np.linalg.eigvals(Af - np.outer(Bf, K)))))
         vec = P @ G
@@ -303,11 +302,17 @@ class LateralController:
         self.Ad[k], self.Bd[k], self.G[k] = Ad, Bd, G
 
     def feedback_weight(self, v: float) -> float:
-        """The feedback's control weight r(v) at speed v (LateralConfig.r_exponent)."""
-        c, g = self.cfg, self._yaw_gain(v)
-        g_low = self._yaw_gain(c.r_low_speed)
-        return (c.r * (g / self._yaw_gain(c.r_speed)) ** c.r_exponent
-                * (min(g, g_low) / g_low) ** c.r_low_exponent)
+        """The feedback's control weight r(v) at speed v (LateralConfig.r_exponent and
+        r_low_exponent)."""
+        c = self.cfg
+        return (c.r * (self._yaw_gain(v) / self._yaw_gain(c.r_speed)) ** c.r_exponent
+                * self._below(v, c.r_low_speed, c.r_low_exponent))
+
+    def _below(self, v: float, speed: float, exponent: float) -> float:
+        """(min(G(v), G(speed)) / G(speed))^exponent: a weight's further fall with the steady
+        yaw gain below ``speed`` (1 from ``speed`` on)."""
+        g = self._yaw_gain(speed)
+        return (min(self._yaw_gain(v), g) / g) ** exponent
 
     def _yaw_gain(self, v: float) -> float:
         """Steady-state lateral acceleration per road-wheel angle, v^2 / (L + K v^2)."""
