@@ -24,14 +24,10 @@ from collections import deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-import rclpy
 from geometry_msgs.msg import TwistStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.time import Time
-from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Imu, JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
@@ -42,6 +38,8 @@ from ..can.bus import BusConfig, BusLink
 from ..opm import preset
 from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, pedals_msg, steering_msg,
                            time_from_msg, time_msg, twist_msg)
+from ..ros.lockstep import SIM_TIME_EPS, ClockFollower, SlotPacer, wait_while
+from ..ros.outbox import Outbox
 from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap, wanted
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
@@ -88,18 +86,12 @@ EXPLAIN = {
 #: /clock: the newest only, reliably (mock_vehicle's lockstep waits for this node's frame of
 #: each /clock instant: a lost message would hold the simulation up).
 CLOCK_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-#: Under use_sim_time, slots of simulated time the send loop still fills after /clock jumped.
-SIM_CATCH_UP = 5
-#: s: simulated instants closer than this are the same instant.
-SIM_TIME_EPS = 1e-6
 #: Under use_sim_time, wall-clock s a tick waits for the reader thread to take the feedback
 #: of the slot before (see _await_reader).
 READER_WAIT_S = 0.5
 #: Under use_sim_time, wall-clock s a tick of an engaged bridge waits for its executor to take
 #: a command when the newest is half the command timeout old (see _await_command).
 COMMAND_WAIT_S = 1.0
-#: /clock messages remembered to stamp frames by their arrival (at 100 Hz: 0.64 s).
-CLOCK_HISTORY = 64
 #: auto_engage waits for this long a stretch of healthy feedback, s.
 AUTO_ENGAGE_SETTLE_S = 1.0
 #: Disengagement reasons that are the driver's doing (WARN), not a fault (ERROR).
@@ -121,12 +113,8 @@ class CanBridgeNode(Node):
         cfg = declare_from_config(self, DESCRIPTIONS, section=topics.CAN_BRIDGE_NODE,
                                   ranges=RANGES)
         self._sim_time = bool(self.get_parameter("use_sim_time").value)
-        self._sim_now = 0.0                  # s, the latest /clock (use_sim_time)
-        self._clock_tick = threading.Event()
-        # (time.time() when taken, simulated t) of the newest /clock messages: a frame is
-        # stamped with the simulated time in force when it reached this host's socket
-        self._clock_walls: deque = deque(maxlen=CLOCK_HISTORY)
-        self._clock_node = None
+        # under use_sim_time: /clock, taken in a thread of its own (ros/lockstep.py)
+        self._sim_clock: ClockFollower | None = None
         bus_cfg = BusConfig(str(cfg["interface"]), str(cfg["channel"]), int(cfg["bitrate"]),
                             float(cfg["reconnect_min_s"]), float(cfg["reconnect_max_s"]))
         vehicle = VehicleParams.load(cfg["vehicle_yaml"] or None)
@@ -194,7 +182,7 @@ class CanBridgeNode(Node):
         self._bus_state = "starting"      # so the first state, up or down, is logged
         self._stop = threading.Event()
         if self._sim_time:
-            self._start_clock_reader()
+            self._sim_clock = ClockFollower(self, topics.CLOCK, CLOCK_QOS)
         self.create_timer(float(cfg["diagnostics_period"]), self._publish_diagnostics,
                           callback_group=io_group)
         # A change of the safety or bus state is logged and reported by the executor, woken
@@ -211,6 +199,9 @@ class CanBridgeNode(Node):
         # runner's start-up (its GC collection, the executor's first wait) are done by then.
         # Started in the constructor, its first frame was followed by a 220 ms gap on an idle
         # machine (the mock's MDPS and pedal command timeouts at start-up).
+        self._publish_errors: deque = deque(maxlen=5)    # the latest failed publishes
+        self._outbox = None if self._sim_time else Outbox(
+            "publish", on_error=lambda exc: self._publish_errors.append(repr(exc)))
         self._sender = threading.Thread(target=self._send_loop, name="can-tx", daemon=True)
         self._start_timer = self.create_timer(0.0, self._start_sender, callback_group=io_group)
 
@@ -221,43 +212,9 @@ class CanBridgeNode(Node):
 
     # -- time -----------------------------------------------------------------------------------
     def _now(self) -> float:
-        if self._sim_time:
-            return self._sim_now
+        if self._sim_clock is not None:
+            return self._sim_clock.now
         return self.get_clock().now().nanoseconds * 1e-9
-
-    def _start_clock_reader(self) -> None:
-        """Under use_sim_time: /clock taken by a helper node spun by its own executor in its
-        own thread, so the send loop and the frame stamps follow the simulated time however
-        busy the node's executor is (the node's own clock follows /clock too, for stamps of
-        /diagnostics and its timers)."""
-        self._clock_node = rclpy.create_node(f"{self.get_name()}_clock", context=self.context,
-                                             use_global_arguments=False,  # not our remaps
-                                             start_parameter_services=False,
-                                             enable_rosout=False)
-        self._clock_node.create_subscription(Clock, topics.CLOCK, self._on_clock, CLOCK_QOS)
-        # The node's own clock follows the helper's /clock too (set in _on_clock): rclpy's
-        # /clock subscription of use_sim_time, a second one in this process, costs the
-        # executor a callback per /clock (100 Hz of simulated time) for the same time.
-        for sub in list(self.subscriptions):
-            if sub.topic_name == topics.CLOCK:
-                self.destroy_subscription(sub)
-        self._clock_exec = SingleThreadedExecutor(context=self.context)
-        self._clock_exec.add_node(self._clock_node)
-        threading.Thread(target=self._spin_clock, name="clock", daemon=True).start()
-
-    def _spin_clock(self) -> None:
-        try:
-            self._clock_exec.spin()
-        except Exception:      # shutting down
-            pass
-
-    def _on_clock(self, msg: Clock) -> None:
-        t = time_from_msg(msg.clock)
-        if t >= self._sim_now or t < self._sim_now - 1.0:   # ignore reordering, follow a reset
-            self._sim_now = t
-            self._clock_walls.append((time.time(), t))
-            self.get_clock().set_ros_time_override(Time.from_msg(msg.clock))
-        self._clock_tick.set()
 
     def _frame_time(self, frame) -> float:
         """The node's time when frame reached this host's socket (python-can's receive
@@ -265,14 +222,9 @@ class CanBridgeNode(Node):
         time, the newest /clock taken before that instant: the reader thread may take the
         frame only after a later /clock (measured: 1 frame in 10 stamped a 10 ms slot late,
         which skews the estimator's time base); the kernel's stamp is not late."""
-        if not self._sim_time:
+        if self._sim_clock is None:
             return self._now()
-        ts = frame.timestamp
-        if ts > 0.0:
-            for wall, t in reversed(list(self._clock_walls)):   # (a copy: the clock thread)
-                if wall <= ts:
-                    return t
-        return self._sim_now
+        return self._sim_clock.at(frame.timestamp)
 
     def _tick_time(self) -> float:
         """Clock of the jitter measurement: steady wall time, or ROS time under sim time."""
@@ -405,43 +357,33 @@ class CanBridgeNode(Node):
                     self._missed_ticks += missed
 
     def _loop_ros_time(self) -> None:
-        period = self._period
-        woken = self._clock_tick
-        due = None
+        woken = self._sim_clock.tick
+        slots = SlotPacer(self._period)
         while not self._stop.is_set():
             woken.clear()
-            # (the slot times are sums of the period, /clock's sums of the model step: equal
-            # instants differ in the last bits, which must not put a tick off by a slot)
-            now = self._now() + SIM_TIME_EPS
-            if now <= SIM_TIME_EPS:          # no /clock yet
-                woken.wait(0.05)
-                continue
-            if due is None and not self.link.up:
+            now = self._now()
+            if slots.due is None and now > 0.0 and not self.link.up:
                 # the first tick waits for the bus: on simulated time a slot is ticked once,
                 # and mock_vehicle's lockstep waits for the frame of the slot, so a first
                 # frame dropped by a bus still opening would never be sent again
                 woken.wait(0.05)
                 continue
-            if due is None or now < due - 2 * period:   # first tick, or time went back
-                due = now - SIM_TIME_EPS
-            if now < due:
+            missed, late = slots.missed, slots.late
+            due = slots.next_slot(now)
+            if due is None:                  # no /clock yet, or the slot is not due
                 woken.wait(0.05)
                 continue
-            if now - due > SIM_CATCH_UP * period:      # too far behind: skip, keep the phase
-                missed = int((now - due) // period)
-                due += missed * period
+            if (slots.missed, slots.late) != (missed, late):
                 with self._lock:
-                    self._missed_ticks += missed
+                    self._missed_ticks += slots.missed - missed
+                    self._late_ticks += slots.late - late
             # Each 10 ms slot of simulated time gets its tick, at the slot's time, even when
             # /clock jumped over it (a /clock message taken late or dropped): the frames are
             # due by simulated time and the receiver checks them on it.
-            if now - due >= period:
-                with self._lock:
-                    self._late_ticks += 1        # a slot filled after /clock passed it
             self._await_reader(due)
             self._await_command(due)
             self._tick(due)
-            due += period
+            slots.done()
 
     def _await_reader(self, due: float) -> None:
         """Under sim time: before the tick of slot ``due``, give the reader thread up to
@@ -487,15 +429,8 @@ class CanBridgeNode(Node):
 
     def _await_news(self, waiting, timeout: float) -> None:
         """Wait (wall clock, at most timeout) while waiting() holds, evaluated under the lock
-        and again whenever a frame or a command has been taken (no polling: in the emulated
-        vcan0 VM every wake-up is dear)."""
-        deadline = time.monotonic() + timeout
-        with self._news:
-            while waiting() and not self._stop.is_set():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return
-                self._news.wait(left)
+        and again whenever a frame or a command has been taken (lockstep.wait_while)."""
+        wait_while(self._news, waiting, timeout, self._stop)
 
     def _tick(self, now: float | None = None) -> None:
         if now is None:
@@ -539,7 +474,9 @@ class CanBridgeNode(Node):
             with self._lock:
                 self._latencies.append(latency)
         if not self._sim_time:
-            self._publish_feedback(imu, sas, wheels, mdps, pedals, checkers)
+            # on the wall clock after the frames, from a thread of its own: a DDS publish can
+            # stall (ros/outbox.py), and the car's frames must not wait for it
+            self._outbox.post(self._publish_feedback, imu, sas, wheels, mdps, pedals, checkers)
         if self._record is not None:
             # (the age the safety layer judges: the command's arrival to this tick)
             self._record.write(f"{now:.6f},{age * 1e3:.3f},{interval * 1e3:.3f},"
@@ -719,6 +656,10 @@ class CanBridgeNode(Node):
         tx_kv["jitter_max_since_start_ms"] = f"{max_jitter * 1e3:.3f}"
         tx_kv.update({f"latency_{k}_ms": f"{v:.3f}" for k, v in latency.items()})
         tx_kv["clock"] = "ros (sim)" if self._sim_time else "steady"
+        if self._outbox is not None:     # the feedback's publications (ros/outbox.py)
+            tx_kv.update({k: str(v) for k, v in self._outbox.report().items()})
+            if self._publish_errors:
+                tx_kv["publish_error"] = self._publish_errors[-1]
 
         s_safety.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
         s_bus.values = [KeyValue(key=k, value=str(v)) for k, v in link.items()]
@@ -733,12 +674,13 @@ class CanBridgeNode(Node):
         self._stop.set()
         if self._sender.is_alive():
             self._sender.join(timeout=1.0)
+        if self._outbox is not None:
+            self._outbox.close()
         self.link.close()
         if self._record is not None:
             self._record.close()
-        if self._clock_node is not None:
-            self._clock_exec.shutdown(timeout_sec=1.0)
-            self._clock_node.destroy_node()
+        if self._sim_clock is not None:
+            self._sim_clock.close()
 
 
 def _describe_invalid(invalid) -> str:

@@ -24,7 +24,8 @@ within lockstep_timeout_s it is taken as gone (counted, logged) until it shows a
 node that died or was never started cannot freeze the car's world. Until the peers of
 lockstep_expect have shown themselves (the bridge: its first command frame; the controller:
 its first /control/command), however long they take to start, the simulated time creeps: one
-/clock step per LOCKSTEP_CREEP_S of wall time, so the simulation does not run ahead, burning
+/clock step per LOCKSTEP_CREEP_S of wall time (the lockstep lives in ros/lockstep.py, with
+the bridge's side of it), so the simulation does not run ahead, burning
 the CPU the starting nodes need, yet a starting peer always gets a new instant to answer (a
 peer answers each instant once: standing still at one instant, an answer lost there, as a
 frame sent before the receiving socket was open, would hold the simulation forever).
@@ -60,6 +61,8 @@ from ..can.records import Kind
 from ..paths import config_path
 from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_from_msg,
                            time_msg)
+from ..ros.lockstep import LockstepOwner
+from ..ros.outbox import Outbox
 from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap, wanted
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
@@ -156,16 +159,6 @@ CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
 #: Wall-clock seconds the simulation may fall behind before it gives up catching up (on the
 #: wall clock; with publish_clock it slips after two steps).
 MAX_LAG_S = 0.1
-#: Wall-clock seconds of a lockstep wait after which /clock is published again, at the least;
-#: at the most LOCKSTEP_REPEAT_MAX_S. The first repeat comes after 3 times the usual answer
-#: time (a running mean), each next one after twice the last interval: a repeat goes to every
-#: subscriber of /clock (six in the closed loop), and in the emulated vcan0 VM, where answers
-#: take 0.1-0.5 s, a repeat every 50 ms was most of the DDS traffic.
-LOCKSTEP_REPEAT_S = 0.05
-LOCKSTEP_REPEAT_MAX_S = 1.0
-#: While a peer of lockstep_expect has not shown itself: wall-clock seconds per /clock step
-#: (the simulated time creeps, at 0.1 x real time with /clock at 100 Hz).
-LOCKSTEP_CREEP_S = 0.1
 #: Seconds the process may take to shut down after close() (see arm_shutdown_guard).
 SHUTDOWN_GRACE_S = 5
 
@@ -230,8 +223,6 @@ class MockVehicleNode(Node):
                 raise ValueError(reason)
         if cfg["lockstep"] and not cfg["publish_clock"]:
             raise ValueError("lockstep: needs publish_clock (the simulation owns the time)")
-        if not cfg["lockstep_timeout_s"] > 0:
-            raise ValueError(f"lockstep_timeout_s: must be > 0, got {cfg['lockstep_timeout_s']}")
         if cfg["sensor_noise_scale"] < 0:
             raise ValueError(f"sensor_noise_scale: must be >= 0, got {cfg['sensor_noise_scale']}")
 
@@ -279,26 +270,15 @@ class MockVehicleNode(Node):
         self._rtf_measured = math.nan
         self._apply_injection()
         self._lockstep = bool(cfg["lockstep"])
-        self._lockstep_timeout = float(cfg["lockstep_timeout_s"])
-        self._sync = threading.Condition()
         self._cmd_id = codec.frame_id(Kind.STEERING_COMMAND)   # the fastest command: 100 Hz
-        self._cmd_frames = 0                 # steering command frames received (all time)
-        self._ctl_stamp = -math.inf          # s, stamp of the newest /control/command
-        self._ctl_period = controller_period()
-        self._peers = {"can_bridge": False, "controller": False}   # shown, not gone
         expect = [p.strip() for p in str(cfg["lockstep_expect"]).split(",") if p.strip()]
-        unknown = sorted(set(expect) - set(self._peers))
-        if unknown:
-            raise ValueError(f"lockstep_expect: unknown peers {unknown} (peers: "
-                             f"{', '.join(self._peers)})")
         if expect and not self._lockstep:
             raise ValueError("lockstep_expect: needs lockstep")
-        self._expected = set(expect)         # not yet shown: no timeout for them
-        self._lock_waits = {k: 0 for k in self._peers}              # slots waited for
-        self._lock_timeouts = {k: 0 for k in self._peers}
-        self._lock_wait_s = 0.0              # wall-clock s spent waiting, all peers
-        self._answer_s = 0.0                 # running mean of a lockstep wait, wall-clock s
-        self._clock_repeats = 0
+        # the peers' answers after each /clock instant (ros/lockstep.py)
+        self._peers = LockstepOwner(
+            expect, float(cfg["lockstep_timeout_s"]), controller_period(),
+            republish=lambda t: self._pub_clock.publish(Clock(clock=time_msg(t))),
+            say=self._say, stopped=lambda: self._stop.is_set())
         self._gt_published = 0               # /sim/ground_truth messages sent
         self._record = open_record(cfg["record_file"],
                                    "t,x,y,yaw,v_x,v_y,yaw_rate,a_x,a_y,j_x,j_y,"
@@ -332,6 +312,9 @@ class MockVehicleNode(Node):
         self._say_guard = self.create_guard_condition(self._log_said)
         self._step_due = math.nan            # monotonic s at which the current step was due
         self._frame_t = -math.inf            # model time given to the newest received frame
+        # on the wall clock the model loop posts its messages to a thread of their own
+        self._outbox = None if self._publish_clock else Outbox(
+            "publish", on_error=lambda exc: self._say("error", f"publish failed: {exc!r}"))
         self._thread = threading.Thread(target=self._simulate, name="sim", daemon=True)
         self._thread.start()
         self.create_timer(self._period, self._publish_diagnostics)
@@ -409,76 +392,10 @@ class MockVehicleNode(Node):
     def _on_frame(self, frame) -> None:             # BusLink reader thread
         self._rx.append(frame)
         if self._lockstep and frame.arbitration_id == self._cmd_id:
-            with self._sync:
-                self._cmd_frames += 1
-                self._shown("can_bridge")
+            self._peers.frame_seen()
 
     def _on_command(self, msg: JointState) -> None:
-        with self._sync:
-            self._ctl_stamp = max(self._ctl_stamp, time_from_msg(msg.header.stamp))
-            self._shown("controller")
-
-    def _shown(self, peer: str) -> None:           # with self._sync held
-        if peer in self._expected:
-            self._expected.discard(peer)
-            self._say("info", f"lockstep: {peer} is up")
-        self._peers[peer] = True
-        self._sync.notify_all()
-
-    def _await_peers(self, t: float, frames_before: int) -> None:
-        """Wait until the bridge has sent its command frame after /clock t and the controller
-        has stamped a command within its period of t (each if it is around)."""
-        # the controller's timer fires at multiples of its period; half a /clock step of
-        # tolerance absorbs the float sums of the model time
-        ctl_due = t - self._ctl_period + 0.5 * self.mock.dt * self._clock_every
-        start = time.monotonic()
-        deadline = start + self._lockstep_timeout
-        interval = max(LOCKSTEP_REPEAT_S, 3.0 * self._answer_s)
-        repeat_at = start + interval
-        waited = set()
-        answered = False
-        with self._sync:
-            while not self._stop.is_set():
-                missing = []
-                if self._peers["can_bridge"] and self._cmd_frames <= frames_before:
-                    missing.append("can_bridge")
-                if self._peers["controller"] and self._ctl_stamp < ctl_due:
-                    missing.append("controller")
-                if not missing and not self._expected:
-                    answered = True
-                    break
-                waited.update(missing)
-                now = time.monotonic()
-                if not missing and now - start >= LOCKSTEP_CREEP_S:
-                    # a peer still starting: the next instant (its answer to this one may
-                    # have been lost, or it needs the time to move: a timer's first period)
-                    break
-                left = deadline - now
-                if not missing:
-                    left = start + LOCKSTEP_CREEP_S - now
-                elif left <= 0:
-                    for peer in missing:
-                        self._peers[peer] = False
-                        self._lock_timeouts[peer] += 1
-                    self._say("warning",
-                              f"lockstep: no answer from {', '.join(missing)} at t={t:.3f} s "
-                              f"within {self._lockstep_timeout:g} s; going on without until "
-                              f"it shows again")
-                    break
-                self._sync.wait(max(min(left, repeat_at - time.monotonic()), 0.0005))
-                if time.monotonic() >= repeat_at:
-                    # a subscriber that lost the message (best effort: rclpy's own /clock
-                    # subscription) gets it again
-                    self._pub_clock.publish(Clock(clock=time_msg(t)))
-                    self._clock_repeats += 1
-                    interval = min(2.0 * interval, LOCKSTEP_REPEAT_MAX_S)
-                    repeat_at = time.monotonic() + interval
-            for peer in waited:
-                self._lock_waits[peer] += 1
-            took = time.monotonic() - start
-            self._lock_wait_s += took
-            if answered:
-                self._answer_s += 0.05 * (took - self._answer_s)
+        self._peers.command_seen(time_from_msg(msg.header.stamp))
 
     def _say(self, level: str, message: str) -> None:
         """A log line from the model or the reader thread, logged by the executor: rclpy's
@@ -535,8 +452,7 @@ class MockVehicleNode(Node):
             self._step_due = due
             due += period
             try:
-                with self._sync:
-                    frames_before = self._cmd_frames
+                frames_before = self._peers.frames_now()
                 t_clock = self._one_step(dt, frames_before)
                 if t_clock is not None:
                     due = max(due, time.monotonic() - period)  # waiting is not falling behind
@@ -572,9 +488,22 @@ class MockVehicleNode(Node):
             # time (the bridge has sent its frame of the slot, so it has taken the /clock).
             self._pub_clock.publish(Clock(clock=time_msg(state.t)))
             if self._lockstep:
-                self._await_peers(state.t, frames_before)
+                # half a /clock step of tolerance for the controller's stamps (float sums)
+                self._peers.await_answers(state.t, frames_before,
+                                          0.5 * self.mock.dt * self._clock_every)
                 waited = state.t
         self.link.send(frames)
+        if steps % self._gt_every and pose is None:
+            pass                            # nothing to record or publish at this step
+        elif self._outbox is not None:  # on the wall clock: never wait for DDS (ros/outbox.py)
+            self._outbox.post(self._publish_step, state, stamp, yaw_rate, dt, pose, steps)
+        else:
+            self._publish_step(state, stamp, yaw_rate, dt, pose, steps)
+        return waited
+
+    def _publish_step(self, state, stamp, yaw_rate: float, dt: float, pose, steps: int) -> None:
+        """The step's record and messages (on the wall clock from the outbox's thread)."""
+        m = self.mock
         if steps % self._gt_every == 0:     # (messages are built only for subscribers)
             if self._record is not None:
                 # t: the stamp of the messages, the time base of every record of a drive
@@ -598,7 +527,6 @@ class MockVehicleNode(Node):
             self._pub_odom.publish(pose_msg(pose, stamp, self._world, self._base,
                                             g.position_noise_std, g.yaw_noise_std,
                                             g.speed_noise_std, g.yaw_rate_noise_std))
-        return waited
 
     def _watch_commands(self, t: float) -> None:
         for kind in COMMAND_KINDS:
@@ -640,12 +568,8 @@ class MockVehicleNode(Node):
                        real_time_factor=self._rtf,
                        measured_real_time_factor=self._rtf_measured, overruns=self._overruns,
                        publish_clock=self._publish_clock, lockstep=self._lockstep,
-                       lockstep_expecting=",".join(sorted(self._expected)),
-                       lockstep_wait_s=self._lock_wait_s,
-                       lockstep_answer_s=self._answer_s, clock_repeats=self._clock_repeats,
-                       **{f"lockstep_{k}": v for k, v in self._peers.items()},
-                       **{f"lockstep_waits_{k}": v for k, v in self._lock_waits.items()},
-                       **{f"lockstep_timeouts_{k}": v for k, v in self._lock_timeouts.items()},
+                       **(self._outbox.report() if self._outbox is not None else {}),
+                       **self._peers.report(),
                        **{f"injected_{k}": v for k, v in self._injected.items()})
         name = self.get_name()
 
@@ -677,6 +601,8 @@ class MockVehicleNode(Node):
         arm_shutdown_guard()
         self._stop.set()
         self._thread.join(timeout=2.0)
+        if self._outbox is not None:
+            self._outbox.close()
         self.link.close()
         if self._record is not None:
             self._record.close()
