@@ -39,7 +39,6 @@ from ..opm import preset
 from ..ros.convert import (command_from_msg, imu_msg, opm_from_msg, pedals_msg, steering_msg,
                            time_from_msg, time_msg, twist_msg)
 from ..ros.lockstep import SIM_TIME_EPS, ClockFollower, SlotPacer, wait_while
-from ..ros.outbox import Outbox
 from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap, wanted
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
@@ -199,9 +198,6 @@ class CanBridgeNode(Node):
         # runner's start-up (its GC collection, the executor's first wait) are done by then.
         # Started in the constructor, its first frame was followed by a 220 ms gap on an idle
         # machine (the mock's MDPS and pedal command timeouts at start-up).
-        self._publish_errors: deque = deque(maxlen=5)    # the latest failed publishes
-        self._outbox = None if self._sim_time else Outbox(
-            "publish", on_error=lambda exc: self._publish_errors.append(repr(exc)))
         self._sender = threading.Thread(target=self._send_loop, name="can-tx", daemon=True)
         self._start_timer = self.create_timer(0.0, self._start_sender, callback_group=io_group)
 
@@ -474,9 +470,7 @@ class CanBridgeNode(Node):
             with self._lock:
                 self._latencies.append(latency)
         if not self._sim_time:
-            # on the wall clock after the frames, from a thread of its own: a DDS publish can
-            # stall (ros/outbox.py), and the car's frames must not wait for it
-            self._outbox.post(self._publish_feedback, imu, sas, wheels, mdps, pedals, checkers)
+            self._publish_feedback(imu, sas, wheels, mdps, pedals, checkers)
         if self._record is not None:
             # (the age the safety layer judges: the command's arrival to this tick)
             self._record.write(f"{now:.6f},{age * 1e3:.3f},{interval * 1e3:.3f},"
@@ -656,10 +650,6 @@ class CanBridgeNode(Node):
         tx_kv["jitter_max_since_start_ms"] = f"{max_jitter * 1e3:.3f}"
         tx_kv.update({f"latency_{k}_ms": f"{v:.3f}" for k, v in latency.items()})
         tx_kv["clock"] = "ros (sim)" if self._sim_time else "steady"
-        if self._outbox is not None:     # the feedback's publications (ros/outbox.py)
-            tx_kv.update({k: str(v) for k, v in self._outbox.report().items()})
-            if self._publish_errors:
-                tx_kv["publish_error"] = self._publish_errors[-1]
 
         s_safety.values = [KeyValue(key=k, value=v) for k, v in kv.items()]
         s_bus.values = [KeyValue(key=k, value=str(v)) for k, v in link.items()]
@@ -674,8 +664,6 @@ class CanBridgeNode(Node):
         self._stop.set()
         if self._sender.is_alive():
             self._sender.join(timeout=1.0)
-        if self._outbox is not None:
-            self._outbox.close()
         self.link.close()
         if self._record is not None:
             self._record.close()

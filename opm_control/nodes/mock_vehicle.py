@@ -62,7 +62,6 @@ from ..paths import config_path
 from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_from_msg,
                            time_msg)
 from ..ros.lockstep import LockstepOwner
-from ..ros.outbox import Outbox
 from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap, wanted
 from ..ros.params import declare as declare_from_config
 from ..ros.params import BUS_RANGES, COMMON_RANGES
@@ -312,9 +311,6 @@ class MockVehicleNode(Node):
         self._say_guard = self.create_guard_condition(self._log_said)
         self._step_due = math.nan            # monotonic s at which the current step was due
         self._frame_t = -math.inf            # model time given to the newest received frame
-        # on the wall clock the model loop posts its messages to a thread of their own
-        self._outbox = None if self._publish_clock else Outbox(
-            "publish", on_error=lambda exc: self._say("error", f"publish failed: {exc!r}"))
         self._thread = threading.Thread(target=self._simulate, name="sim", daemon=True)
         self._thread.start()
         self.create_timer(self._period, self._publish_diagnostics)
@@ -493,17 +489,6 @@ class MockVehicleNode(Node):
                                           0.5 * self.mock.dt * self._clock_every)
                 waited = state.t
         self.link.send(frames)
-        if steps % self._gt_every and pose is None:
-            pass                            # nothing to record or publish at this step
-        elif self._outbox is not None:  # on the wall clock: never wait for DDS (ros/outbox.py)
-            self._outbox.post(self._publish_step, state, stamp, yaw_rate, dt, pose, steps)
-        else:
-            self._publish_step(state, stamp, yaw_rate, dt, pose, steps)
-        return waited
-
-    def _publish_step(self, state, stamp, yaw_rate: float, dt: float, pose, steps: int) -> None:
-        """The step's record and messages (on the wall clock from the outbox's thread)."""
-        m = self.mock
         if steps % self._gt_every == 0:     # (messages are built only for subscribers)
             if self._record is not None:
                 # t: the stamp of the messages, the time base of every record of a drive
@@ -527,6 +512,7 @@ class MockVehicleNode(Node):
             self._pub_odom.publish(pose_msg(pose, stamp, self._world, self._base,
                                             g.position_noise_std, g.yaw_noise_std,
                                             g.speed_noise_std, g.yaw_rate_noise_std))
+        return waited
 
     def _watch_commands(self, t: float) -> None:
         for kind in COMMAND_KINDS:
@@ -568,7 +554,6 @@ class MockVehicleNode(Node):
                        real_time_factor=self._rtf,
                        measured_real_time_factor=self._rtf_measured, overruns=self._overruns,
                        publish_clock=self._publish_clock, lockstep=self._lockstep,
-                       **(self._outbox.report() if self._outbox is not None else {}),
                        **self._peers.report(),
                        **{f"injected_{k}": v for k, v in self._injected.items()})
         name = self.get_name()
@@ -601,8 +586,6 @@ class MockVehicleNode(Node):
         arm_shutdown_guard()
         self._stop.set()
         self._thread.join(timeout=2.0)
-        if self._outbox is not None:
-            self._outbox.close()
         self.link.close()
         if self._record is not None:
             self._record.close()
