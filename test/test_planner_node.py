@@ -179,3 +179,28 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     # the plan goes round the corner no tighter than the car can turn
     yaw_rate_over_v = np.abs(third["yaw_rate"]) / np.maximum(third["v"], 0.5)
     assert yaw_rate_over_v[third["v"] > 0.5].max() <= 1.0 / float(kv["turning_radius_m"]) * 1.05
+
+    # a new route by the writable route_file: a file that is missing, or empty, is refused
+    # with the reason (the last trajectory stays); a good one is planned on at once, with its
+    # speed limit
+    def set_route(value):
+        return client.call(SetParametersAtomically, "/planner/set_parameters_atomically",
+                           SetParametersAtomically.Request(parameters=[
+                               Parameter("route_file", value=value).to_parameter_msg()])).result
+
+    res = set_route(str(tmp_path / "missing.csv"))
+    assert not res.successful and "missing.csv" in res.reason
+    res = set_route("")
+    assert not res.successful and "route in use stays" in res.reason
+    limited = tmp_path / "limited.csv"
+    xs = np.arange(0.0, 250.0, 2.0)
+    limited.write_text("# x,y,speed_limit\n" + "".join(f"{x:.1f},0.0,6.0\n" for x in xs))
+    plans = len(traj)
+    assert plans == 3 and planner.alive()
+    res = set_route(str(limited))
+    assert res.successful, res.reason
+    client.wait_for(lambda: len(traj) > plans, timeout=60, what="a plan on the new route_file")
+    fourth = trajectory_arrays(traj.last())
+    assert fourth["x"][-1] == pytest.approx(xs[-1], abs=1.0)
+    assert np.all(np.abs(fourth["y"]) < 1e-6)
+    assert fourth["v"].max() <= 6.0 + 1e-3 and fourth["v"].max() > 5.0

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path as PathMsg
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -40,7 +41,7 @@ from ..ros.convert import (opm_from_msg, path_to_xy, profile_to_trajectory,
                            xy_to_path)
 from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
-from ..ros.params import COMMON_RANGES
+from ..ros.params import COMMON_RANGES, defaults, descriptor
 from ..ros.qos import LATCHED, subscribe_sensor
 from ..ros.runner import run
 
@@ -60,8 +61,6 @@ DESCRIPTIONS = {
     "sensor_reliability": "QoS reliability of the sensor subscriptions (odometry): "
                           "best_effort (matches best-effort and reliable publishers) or "
                           "reliable",
-    "route_file": "route CSV (x,y[,speed_limit]); relative names are under config/routes/; "
-                  "empty: wait for /planning/reference_path",
     "closed": "the route is a closed loop",
     "end": "'stop' (come to rest at the end) or 'free'",
     "frame_id": "frame of the route, the trajectory and the path",
@@ -87,6 +86,12 @@ DESCRIPTIONS = {
     "diagnostics_period": "seconds between /diagnostics messages",
     "mcap_file": MCAP_FILE_DESCRIPTION,
 }
+#: Writable at run time (declared by the node itself): setting it plans on the new route, as
+#: a new /planning/reference_path does; a file that cannot be read or planned on is refused with
+#: the reason, and the route in use stays.
+ROUTE_FILE_DESCRIPTION = ("route CSV (x,y[,speed_limit]); relative names are under "
+                          "config/routes/; empty: wait for /planning/reference_path; writable "
+                          "(a new route, planned on at once)")
 #: Inclusive ranges of the numeric parameters (ros/params.py descriptor(); docs/nodes.md).
 RANGES = {
     "v_max_kmh": (1.0, 250.0), "jerk_margin": (0.0, 0.2), "turning_margin": (0.0, 0.9),
@@ -119,7 +124,12 @@ class _Plan:
 class PlannerNode(Node):
     def __init__(self) -> None:
         super().__init__("planner")
-        cfg = declare_from_config(self, DESCRIPTIONS, section="planner", ranges=RANGES)
+        cfg = declare_from_config(self, DESCRIPTIONS, section="planner", ranges=RANGES,
+                                  skip={"route_file"})
+        default_route = defaults("planner")["route_file"]
+        cfg["route_file"] = self.declare_parameter(
+            "route_file", default_route,
+            descriptor(ROUTE_FILE_DESCRIPTION, default_route, read_only=False)).value
         if cfg["end"] not in ("stop", "free"):
             raise ValueError(f"end: must be 'stop' or 'free', got {cfg['end']!r}")
         if not float(cfg["replan_lookahead_s"]) >= 0.0:
@@ -164,17 +174,54 @@ class PlannerNode(Node):
         self.create_timer(float(cfg["diagnostics_period"]), self._publish_diagnostics)
 
         if cfg["route_file"]:
-            path = Path(cfg["route_file"])
-            if not path.is_absolute():
-                path = config_path("routes") / path
-            self._set_route(Route.from_csv(path, closed=bool(cfg["closed"]),
-                                           **self._route_options), f"route {path}")
+            path = self._route_path(str(cfg["route_file"]))
+            self._set_route(self._read_route(path), f"route {path}")
+        # a route_file set at run time: read (and judged) before it is accepted
+        self._new_route: tuple[str, Route, Path] | None = None
+        self.add_on_set_parameters_callback(self._judge)
+        self.add_post_set_parameters_callback(self._applied)
         self._worker = threading.Thread(target=self._work, name="planner-solve", daemon=True)
         self._worker.start()
         self.get_logger().info("waiting for the active OPM on " + topics.OPM_ACTIVE
                                if self._opm is None else "ready")
 
     # -- inputs -------------------------------------------------------------------------------
+    @staticmethod
+    def _route_path(name: str) -> Path:
+        path = Path(name)
+        return path if path.is_absolute() else config_path("routes") / path
+
+    def _read_route(self, path: Path) -> Route:
+        return Route.from_csv(path, closed=bool(self._cfg["closed"]), **self._route_options)
+
+    def _judge(self, params) -> SetParametersResult:
+        """A route_file set at run time is read now: refused, with the reason, when it is
+        empty (the route in use cannot be dropped), missing or not a route the car can
+        drive."""
+        for p in params:
+            if p.name != "route_file":
+                continue
+            name = str(p.value)
+            if not name:
+                return SetParametersResult(
+                    successful=False, reason="route_file: empty; the route in use stays")
+            path = self._route_path(name)
+            try:
+                route = self._read_route(path)
+            except (OSError, PlanningError, ValueError) as exc:
+                return SetParametersResult(successful=False,
+                                           reason=f"route_file {path}: {exc}")
+            self._new_route = (name, route, path)
+        return SetParametersResult(successful=True)
+
+    def _applied(self, params) -> None:
+        for p in params:
+            if p.name == "route_file" and self._new_route is not None \
+                    and self._new_route[0] == str(p.value):
+                _, route, path = self._new_route
+                self._new_route = None
+                self._set_route(route, f"route {path} (route_file set)")
+
     def _on_opm(self, msg: Float64MultiArray) -> None:
         arrived = self.get_clock().now().nanoseconds
         try:
