@@ -611,8 +611,9 @@ def test_bridge_publishes_the_pedal_positions_the_car_reports(rig):
 
 @ros
 @records("truth", "accel", "jerk")
-def test_watchdog_stops_the_car_when_commands_die(rig):
-    rig.start_pair(bridge={"auto_engage": "true"})
+def test_watchdog_stops_the_car_when_commands_die(rig, tmp_path):
+    record = tmp_path / "bridge.csv"
+    rig.start_pair(bridge={"auto_engage": "true", "record_file": str(record)})
     drive_until(rig, 4.0, throttle=0.5)
     s = rig.client.samples
     rig.command(None)                               # the controller goes silent
@@ -642,6 +643,17 @@ def test_watchdog_stops_the_car_when_commands_die(rig):
     assert peak_decel < -1.0, f"{peak_decel}: the watchdog did not brake (coasting is -0.12)"
     assert veh["mdps_active"] == "False", "MDPS not released in the controlled stop"
     assert rig.bridge("safety")["state"] == "stopping"
+    # the bridge's record counts the stop as a missed deadline: the tick that judged the
+    # command stale is an engaged tick (the state as it began), with that command's age past
+    # command_timeout_s, as the bench counts them (tools/closed_loop.py _timing)
+    timeout_ms = Codec.from_config(None).config.safety.command_timeout_s * 1e3
+    time.sleep(0.3)                        # (the record's writer flushes every 0.1 s)
+    rows = np.loadtxt(record, delimiter=",", skiprows=1, ndmin=2)
+    engaged = rows[rows[:, 3] > 0.5]
+    assert len(engaged) > 100
+    stale = engaged[engaged[:, 1] > timeout_ms]
+    assert len(stale) == 1, stale          # the first stale tick stops the car
+    assert rows[-1, 3] == 0.0
 
 
 @ros

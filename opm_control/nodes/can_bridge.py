@@ -58,8 +58,8 @@ DESCRIPTIONS = {
     "initial_preset": "OPM preset used until /opm/active arrives",
     "base_frame": "frame_id of /vehicle/twist and /vehicle/imu",
     "jitter_window_s": "s of ticks over which send jitter and latency are reported",
-    "record_file": "CSV written at every tick (t, command_age_ms, interval_ms, engaged); "
-                   "empty: none",
+    "record_file": "CSV written at every tick (t, command_age_ms, interval_ms, engaged: as "
+                   "the tick began, the state its command was judged in); empty: none",
     "diagnostics_period": "s between /diagnostics messages",
     "mcap_file": MCAP_FILE_DESCRIPTION,
 }
@@ -434,11 +434,13 @@ class CanBridgeNode(Node):
         with self._lock:
             if self._auto_engage and self.bridge.safety.state is not SafetyState.ENGAGED:
                 self._auto_engage_step(now)
+            # engaged as the tick begins: the state its command is judged in (the tick whose
+            # stale command stops the car is an engaged tick, with that command's age)
+            engaged = self.bridge.safety.state is SafetyState.ENGAGED
             step = self.bridge.step(now)
             arrival, self._cmd_arrival = self._cmd_arrival, None
             t = now if self._sim_time else time.monotonic()
             age = now - self._cmd_time
-            engaged = self.bridge.safety.state is SafetyState.ENGAGED
             interval = math.nan
             if self._last_send is not None:
                 interval = t - self._last_send
