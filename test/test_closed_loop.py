@@ -39,7 +39,10 @@ REAL_ROAD_LATERAL_M = 0.08
 #: the lateral error the change of preference is held to: in the R 30 m turn at 7-9 m/s
 #: under the new aggressive plan the stack reached 2.2-6.3 cm from run to run (one of two CI
 #: runs over 5 cm: docs/controller.md, shortfalls), held here to what it does, so that a
-#: change for the worse fails, until the turn after a change of OPM is within MAX_LATERAL_M
+#: change for the worse fails, until the turn after a change of OPM is within MAX_LATERAL_M.
+#: On 2026-12-24 (11 runs, the route given after engagement) 2.6-8.1 cm: 8.1 once, on the
+#: straight after the turn's exit, where the overshoot of the turn decays slowly; this test
+#: then fails (it is not in make test)
 CHANGE_LATERAL_M = 0.08
 
 

@@ -35,20 +35,25 @@ How a drive is arranged (as test/test_can_nodes.py arranges can_bridge and mock_
   simulated time: mock_vehicle ground_truth_rate_hz 10), /control/estimated_accel and
   /control/estimated_jerk (best effort, see _Recorder._subscribe) and /diagnostics.
 - Sequence. No node may join while the car is engaged or about to drive: a participant
-  joining DDS stalled the nodes already running for 50-300 ms (the mock's model loop, the
-  bridge's 50 ms feedback timeout: a disengagement), measured here. So mock_vehicle,
-  controller, planner and preference start at once; the planner has no route_file and waits
-  for /planning/reference_path. On the wall clock, ``settle_s`` after they are up the bridge
-  starts (so its auto_engage meets a settled command stream; the controller holds the brake
-  meanwhile). On simulated time the bridge starts with them, and the simulated time creeps
-  (0.1 x real time) until the bridge and the controller are up (mock_vehicle lockstep_expect:
-  the lockstep is robust to their start order, docs/nodes.md#mock_vehicle). Once it has
-  engaged, the car stands for ``calibration_s`` (the estimator learns its IMU biases at
-  standstill, as control/sim.py's start_delay); then the recorder publishes the route's
-  points on /planning/reference_path (latched, its publisher made at the start), the planner
-  plans from where the car stands, the controller drives. (A route with a speed limit below
-  the planner's cap cannot go by a Path, which has none: then the planner gets route_file and
-  the preference node starts last, its OPM being the trigger.) The drive ends when the
+  joining DDS stalled the nodes already running for 50-700 ms (the mock's model loop, the
+  bridge's 50 ms feedback timeout: a disengagement), measured here (docs/architecture.md,
+  "Timing"). So every node starts at once: mock_vehicle, controller, can_bridge, planner and
+  preference (the lane_change node with them, when there is one); the planner has no
+  route_file and waits for a route. On the wall clock the bridge does not engage by itself:
+  ``settle_s`` after every node is up the recorder calls its engage service (again until it
+  accepts: a fresh command, healthy feedback), so that engagement meets a settled stack (the
+  controller holds the brake meanwhile). On simulated time the bridge engages by itself
+  (auto_engage), and the simulated time creeps (0.1 x real time) until the bridge and the
+  controller are up (mock_vehicle lockstep_expect: the lockstep is robust to their start
+  order, docs/nodes.md#mock_vehicle). Once it has engaged, the car stands for
+  ``calibration_s`` (the estimator learns its IMU biases at standstill, as control/sim.py's
+  start_delay); then the recorder gives the planner the route, from a participant that
+  exists since the start: on /planning/reference_path (latched, its publisher made at the
+  start), or, for a route with a speed limit below the planner's cap (a Path has none), by
+  the planner's writable route_file parameter. The planner plans from where the car stands,
+  the controller drives. (With the lane_change node, which publishes the path, the
+  preference node starts last, its OPM being the trigger: a participant that joins then.)
+  The drive ends when the
   controller reports mode stopped with stop_reason trajectory_end and the true speed is ~0
   (or when the car has rested near the end of the route for 3 s), on any other stop, a
   disengagement, a node's death, or after ``timeout_s``. Everything is then stopped (SIGINT,
@@ -626,6 +631,10 @@ class _Recorder:
         self._param_clients[topics.PREFERENCE_NODE] = n.create_client(
             SetParametersAtomically, f"/{topics.PREFERENCE_NODE}/set_parameters_atomically")
         from std_srvs.srv import Trigger
+        self._param_clients["planner"] = n.create_client(
+            SetParametersAtomically, "/planner/set_parameters_atomically")
+        self._engage = n.create_client(Trigger, f"/{topics.CAN_BRIDGE_NODE}/"
+                                                f"{topics.ENGAGE[2:]}")
         self._lane = {d: n.create_client(Trigger, f"/{topics.LANE_CHANGE_NODE}/{name[2:]}")
                       for d, name in (("left", topics.CHANGE_LEFT),
                                       ("right", topics.CHANGE_RIGHT))}
@@ -666,21 +675,31 @@ class _Recorder:
         res = future.result().result
         return bool(res.successful), str(res.reason)
 
-    def change_lane(self, direction: str, timeout: float = 30.0) -> tuple[bool, str]:
-        """A lane change request to the lane_change node (~/change_left or ~/change_right,
-        std_srvs/Trigger): (accepted, its message)."""
+    def _trigger(self, client, timeout: float, wait_ready: bool) -> tuple[bool, str]:
+        """A std_srvs/Trigger call: (success, message). wait_ready: wait (within timeout)
+        for the service to appear, else it must be there now."""
         from std_srvs.srv import Trigger
-        client = self._lane[direction]
-        if not self.run(lambda: client.service_is_ready()):
-            raise DriveError(f"the lane change service is not available ({client.srv_name})")
-        future = self.run(lambda: client.call_async(Trigger.Request()))
         deadline = time.monotonic() + timeout
+        while not self.run(lambda: client.service_is_ready()):
+            if not wait_ready or time.monotonic() > deadline:
+                raise DriveError(f"{client.srv_name} is not available")
+            time.sleep(0.05)
+        future = self.run(lambda: client.call_async(Trigger.Request()))
         while not future.done():
             if time.monotonic() > deadline:
-                raise DriveError(f"no answer to the lane change request within {timeout:g} s")
+                raise DriveError(f"no answer from {client.srv_name} within {timeout:g} s")
             time.sleep(0.01)
         res = future.result()
         return bool(res.success), str(res.message)
+
+    def engage(self, timeout: float = 30.0) -> tuple[bool, str]:
+        """can_bridge's engage service (std_srvs/Trigger): (engaged, its message)."""
+        return self._trigger(self._engage, timeout, wait_ready=True)
+
+    def change_lane(self, direction: str, timeout: float = 30.0) -> tuple[bool, str]:
+        """A lane change request to the lane_change node (~/change_left or ~/change_right,
+        std_srvs/Trigger): (accepted, its message)."""
+        return self._trigger(self._lane[direction], timeout, wait_ready=False)
 
     def run(self, fn, timeout: float = 15.0):
         """fn() in the recorder's thread (its sockets belong to the namespace)."""
@@ -936,7 +955,7 @@ def _lockstep_timeouts(sim_status: Mapping[str, str]) -> dict[str, int]:
 def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = None,
               mass_factor: float | None = None, extra_delay: float | None = None,
               timeout_s: float, work_dir: str | os.PathLike, name: str | None = None,
-              calibration_s: float = 2.0, settle_s: float = 2.0,
+              calibration_s: float = 2.0, settle_s: float = 3.0,
               start_timeout_s: float = 90.0, sim_time: bool = True,
               real_time_factor: float = DEFAULT_REAL_TIME_FACTOR,
               bus: Mapping[str, str] | None = None, netns: bool | None = None,
@@ -1040,7 +1059,10 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             doc["estimator"]["accel_noise_mps2"] = max(float(imu_noise), 1e-3)
         ctl_params["controller_config"] = str(_write_variant(
             _config("controller.yaml"), work / "controller.yaml", controller_edits))
-    bridge_params = dict(bus, **clock_params, auto_engage="true", diagnostics_period=0.5,
+    # on simulated time the bridge engages by itself (the lockstep waits for it); on the wall
+    # clock the recorder engages it once the stack has settled (see the sequence above)
+    bridge_params = dict(bus, **clock_params, auto_engage="true" if sim_time else "false",
+                         diagnostics_period=0.5,
                          record_file=str(work / BRIDGE_CSV),
                          initial_preset=preset_name if preset_name != "custom" else "road_test")
     route_x, route_y, by_path = _route_points(route)
@@ -1055,10 +1077,12 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             raise Unsupported("the lane_change node needs a route without speed limits below "
                               "the planner's cap (the path goes by /planning/reference_path)")
         by_path = False     # the lane_change node publishes the path; the OPM triggers the plan
-    planner_params = dict(clock_params, route_file="" if by_path else str(route),
-                          closed="false", end="stop", diagnostics_period=0.5)
-    if with_lane:
-        planner_params["route_file"] = ""
+    # the route goes to the planner once the car is engaged and calibrated: on
+    # /planning/reference_path, or (speed limits) by its writable route_file; with the
+    # lane_change node, the OPM is the trigger (the preference node starts last)
+    late_route_file = not by_path and not with_lane
+    planner_params = dict(clock_params, route_file="", closed="false", end="stop",
+                          diagnostics_period=0.5)
     lane_params = dict(clock_params, route_file=str(route), diagnostics_period=0.5)
     # The preference node keeps the wall clock even under sim_time: it has nothing on a clock
     # but the stamp of its /diagnostics, and /clock would cost it a callback per step.
@@ -1172,31 +1196,48 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         start("planner", planner_params)
         if with_lane:
             start("lane_change", lane_params)
-        if by_path:
+        if not sim_time:
+            start("can_bridge", bridge_params)
+        if not with_lane:
             start("preference", pref_params)
         say(f"[{result['name']}] nodes starting in {ns.name} ({result['time_base']}, "
             f"{result['bus']})")
         wait(lambda: bool(rec.status("mock_vehicle: sim")) and bool(
-            rec.status("controller: tracking")), start_timeout_s,
-            "mock_vehicle and controller to come up")
-        wait(planner_says("waiting for a route" if by_path else "waiting for the OPM"),
-             start_timeout_s, "the planner to come up" + (" with the OPM" if by_path else ""))
+            rec.status("controller: tracking")) and bool(rec.status("can_bridge: safety")),
+            start_timeout_s, "mock_vehicle, controller and can_bridge to come up")
+        wait(planner_says("waiting for the OPM" if with_lane else "waiting for a route"),
+             start_timeout_s, "the planner to come up" + ("" if with_lane else " with the OPM"))
         if with_lane:
             wait(lambda: bool(rec.status(f"{topics.LANE_CHANGE_NODE}: lanes")),
                  start_timeout_s, "the lane_change node to come up")
-        if not sim_time:
-            # on the wall clock the bridge last: its auto_engage then meets a settled command
-            # stream (a controller still starting up has gaps of 100-300 ms: the bridge's
-            # command_stale, latched)
+        if sim_time:
+            wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
+                 start_timeout_s, "the bridge to engage (auto_engage)")
+        else:
+            # every node is up: settle (a participant's discovery work goes on for 1-3 s
+            # after it joined, docs/architecture.md "Timing"), then engage by the service
             pause(settle_s, "the stack to settle")
-            start("can_bridge", bridge_params)
-        wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
-             start_timeout_s, "the bridge to engage (auto_engage)")
+            engage_deadline = time.monotonic() + start_timeout_s
+            while True:
+                ok, why = rec.engage()
+                if ok:
+                    break
+                check_alive("the bridge to engage")
+                if time.monotonic() > engage_deadline:
+                    raise DriveError(f"the bridge refused to engage for {start_timeout_s:.0f} "
+                                     f"s: {why}")
+                time.sleep(0.2)
+            wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
+                 start_timeout_s, "the bridge to report engaged")
         result["startup_s"] = round(time.monotonic() - t_begin, 1)
         say(f"[{result['name']}] engaged after {result['startup_s']} s; OPM {the_opm}")
         pause(calibration_s, "the estimator's calibration at standstill")
         if by_path:
             rec.publish_route(route_x, route_y)
+        elif late_route_file:
+            ok, why = rec.set_param("planner", "route_file", str(route))
+            if not ok:
+                raise DriveError(f"the planner refused route_file {route}: {why}")
         else:
             start("preference", pref_params)
         wait(lambda: bool(rec.trajectories), start_timeout_s, "the planned trajectory")
