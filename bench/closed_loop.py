@@ -34,7 +34,9 @@ layer's command_timeout_s, 100 ms), the CAN send jitter p99 (|tick interval - 10
 worst controller period. It exits 1 when a run misses a goal (GOALS of
 opm_control/tools/closed_loop.py: accel and jerk compliance >= 99 %, lateral error <= 5 cm,
 travel within 2 % of the plan, no missed deadline, at rest at the end); the misses are in
-each run's "goal_misses".
+each run's "goal_misses". --load N runs N CPU-bound busy loops beside the drives (each a
+process in a session of its own at the caller's priority, as an unrelated job would be); the
+CPU seconds each got are printed, and in the JSON's "load".
 
 Drives run --jobs at a time (default 2, one per core here), each in a process, a DDS domain
 and a network of its own (as root a network namespace, else udp_loopback with a channel of the
@@ -76,6 +78,7 @@ import multiprocessing
 import os
 import random
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -403,6 +406,44 @@ def _timing_cells(r: dict) -> str:
             f"{_f(r.get('controller_period_ms_max'), '.1f'):>17}")
 
 
+class BusyLoad:
+    """n CPU-bound processes beside the drives (--load): each a Python busy loop at the
+    caller's priority, in a session of its own (an autogroup of its own, as an unrelated job
+    on the machine), for the whole bench. figures(): the CPU seconds each got, from /proc, so
+    that the output shows the load was there and how much of a core it took."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self._procs: list[subprocess.Popen] = []
+        self._t0 = 0.0
+
+    def __enter__(self) -> "BusyLoad":
+        self._t0 = time.monotonic()
+        self._procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"],
+                                        start_new_session=True) for _ in range(self.n)]
+        return self
+
+    def figures(self) -> dict:
+        tick = os.sysconf("SC_CLK_TCK")
+        wall = time.monotonic() - self._t0
+        cpu = []
+        for p in self._procs:
+            try:
+                # /proc/PID/stat: fields 14 and 15 (utime, stime) after the ")" of the name
+                fields = Path(f"/proc/{p.pid}/stat").read_text().rsplit(")", 1)[1].split()
+                cpu.append(round((int(fields[11]) + int(fields[12])) / tick, 1))
+            except (OSError, IndexError, ValueError):
+                cpu.append(None)
+        return {"busy_loops": self.n, "wall_s": round(wall, 1), "busy_cpu_s": cpu,
+                "busy_core_share": [round(c / wall, 3) if c is not None and wall > 0
+                                    else None for c in cpu]}
+
+    def __exit__(self, *exc) -> None:
+        for p in self._procs:
+            p.kill()
+            p.wait()
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
@@ -430,6 +471,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="write each drive's figures (G-G diagram, the drive along the "
                          "route; PNG and SVG) and its MCAP recording (drive.mcap: every "
                          "topic, the CAN frames) to DIR/<run name>/")
+    ap.add_argument("--load", type=int, default=0, metavar="N",
+                    help="N CPU-bound busy loops beside the drives for the whole bench "
+                         "(issue 18: 'with one CPU-bound process beside it'); their CPU "
+                         "seconds are in the output's \"load\"")
     ap.add_argument("--retries", type=int, default=1,
                     help="times a drive that never left the start is tried again (default 1)")
     args = ap.parse_args(argv)
@@ -443,8 +488,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     plan = runs(args, work)
     results: list[dict | None] = [None] * len(plan)
+    load = BusyLoad(max(0, args.load))
     # spawn, not fork: a fresh interpreter per worker, no rclpy or DDS state inherited
-    with concurrent.futures.ProcessPoolExecutor(
+    with load, concurrent.futures.ProcessPoolExecutor(
             max_workers=max(1, args.jobs), mp_context=multiprocessing.get_context("spawn"),
             initializer=_worker_init) as pool:
         base = int(os.environ["ROS_DOMAIN_ID"])
@@ -464,6 +510,7 @@ def main(argv: list[str] | None = None) -> int:
                 f.cancel()
             print(f"closed loop: network namespaces unavailable: {exc}", file=sys.stderr)
             return 2
+        load_figures = load.figures() if args.load > 0 else None
     missed = False
     if args.real_time:
         for r in results:
@@ -473,8 +520,10 @@ def main(argv: list[str] | None = None) -> int:
     out = [run_record(r, EXTRA) for r in results]
     judged = args.real_roads or args.mismatch
     if args.json:
-        print(json.dumps(clean({"runs": out, "wall_s": round(time.monotonic() - t0, 1),
-                                 "work_dir": str(work)}), indent=1, default=str))
+        doc = {"runs": out, "wall_s": round(time.monotonic() - t0, 1), "work_dir": str(work)}
+        if load_figures is not None:
+            doc["load"] = load_figures
+        print(json.dumps(clean(doc), indent=1, default=str))
     else:
         print(table(results, timing=args.real_time))
         if judged:
@@ -482,6 +531,9 @@ def main(argv: list[str] | None = None) -> int:
         for r in results:
             if r.get("goal_misses"):
                 print(f"{r['name']}: misses {'; '.join(r['goal_misses'])}")
+        if load_figures is not None:
+            print(f"load: {load_figures['busy_loops']} busy loop(s), CPU share of a core "
+                  f"{load_figures['busy_core_share']}")
         print(f"{time.monotonic() - t0:.0f} s; logs and samples in {work}")
     if judged and any(r.get("targets_missed") for r in results
                       if r.get("supported") is not False):
