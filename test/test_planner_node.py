@@ -180,7 +180,8 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     yaw_rate_over_v = np.abs(third["yaw_rate"]) / np.maximum(third["v"], 0.5)
     assert yaw_rate_over_v[third["v"] > 0.5].max() <= 1.0 / float(kv["turning_radius_m"]) * 1.05
 
-    # a new route by the writable route_file: a file that is missing, or empty, is refused
+    # a new route by the writable route_file: a file that is missing or not a route, or an
+    # empty name, is refused
     # with the reason (the last trajectory stays); a good one is planned on at once, with its
     # speed limit
     def set_route(value):
@@ -192,6 +193,10 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     assert not res.successful and "missing.csv" in res.reason
     res = set_route("")
     assert not res.successful and "route in use stays" in res.reason
+    garbage = tmp_path / "garbage.csv"          # read, but no route
+    garbage.write_text("x,y\nnot,numbers\n")
+    res = set_route(str(garbage))
+    assert not res.successful and "garbage.csv" in res.reason, res.reason
     limited = tmp_path / "limited.csv"
     xs = np.arange(0.0, 250.0, 2.0)
     limited.write_text("# x,y,speed_limit\n" + "".join(f"{x:.1f},0.0,6.0\n" for x in xs))

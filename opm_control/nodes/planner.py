@@ -204,8 +204,12 @@ class PlannerNode(Node):
             name = str(p.value)
             if not name:
                 return SetParametersResult(
-                    successful=False, reason="route_file: empty; the route in use stays")
+                    successful=False, reason="route_file: empty; a route in use stays (a "
+                                             "new one: /planning/reference_path)")
             path = self._route_path(name)
+            if not path.is_file():          # (not a FIFO or a device: the read must end)
+                return SetParametersResult(
+                    successful=False, reason=f"route_file {path}: not a regular file")
             try:
                 route = self._read_route(path)
             except (OSError, PlanningError, ValueError) as exc:
