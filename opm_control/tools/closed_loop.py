@@ -27,7 +27,8 @@ How a drive is arranged (as test/test_can_nodes.py arranges can_bridge and mock_
   its config/ (an ament prefix in work_dir whose share is the checkout comes first on their
   AMENT_PREFIX_PATH), not an installed copy that may be older.
 - The nodes: mock_vehicle (initial pose at the start of the route: the planner's smoothed
-  first point and heading), can_bridge (auto_engage), controller, planner (closed false, end
+  first point and heading), can_bridge (auto_engage on simulated time; on the wall clock the
+  recorder engages it, see Sequence), controller, planner (closed false, end
   stop) and preference (the OPM; restore_last false, its state file in work_dir).
 - The recorder is a thread of the calling process that has entered the namespace (setns acts
   on the calling thread only) with an rclpy Context of its own: it records the planned
@@ -1217,18 +1218,22 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
             # every node is up: settle (a participant's discovery work goes on for 1-3 s
             # after it joined, docs/architecture.md "Timing"), then engage by the service
             pause(settle_s, "the stack to settle")
+            # (its answer is the engagement: a stop right after it is the drive's to report,
+            # as any later one)
             engage_deadline = time.monotonic() + start_timeout_s
             while True:
-                ok, why = rec.engage()
+                check_alive("the bridge to engage")
+                try:
+                    ok, why = rec.engage()
+                except DriveError:
+                    check_alive("the bridge to engage")     # a dead bridge says why
+                    raise
                 if ok:
                     break
-                check_alive("the bridge to engage")
                 if time.monotonic() > engage_deadline:
                     raise DriveError(f"the bridge refused to engage for {start_timeout_s:.0f} "
                                      f"s: {why}")
                 time.sleep(0.2)
-            wait(lambda: rec.status("can_bridge: safety").get("state") == "engaged",
-                 start_timeout_s, "the bridge to report engaged")
         result["startup_s"] = round(time.monotonic() - t_begin, 1)
         say(f"[{result['name']}] engaged after {result['startup_s']} s; OPM {the_opm}")
         pause(calibration_s, "the estimator's calibration at standstill")
