@@ -417,10 +417,19 @@ class BusyLoad:
         self._procs: list[subprocess.Popen] = []
         self._t0 = 0.0
 
+    #: the loop; it dies with the bench (PR_SET_PDEATHSIG, SIGKILL: a session of its own
+    #: does not get the terminal's signals, and a killed bench runs no __exit__)
+    LOOP = "import ctypes, signal; ctypes.CDLL(None).prctl(1, signal.SIGKILL)\nwhile True: pass"
+
     def __enter__(self) -> "BusyLoad":
         self._t0 = time.monotonic()
-        self._procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"],
-                                        start_new_session=True) for _ in range(self.n)]
+        try:
+            for _ in range(self.n):
+                self._procs.append(subprocess.Popen([sys.executable, "-c", self.LOOP],
+                                                    start_new_session=True))
+        except BaseException:
+            self.__exit__()
+            raise
         return self
 
     def figures(self) -> dict:
