@@ -5,6 +5,13 @@ Nodes publish and subscribe with these names; remap them with --ros-args -r as u
 
 # Nodes
 PREFERENCE_NODE = "opm_preference"
+PLANNER_NODE = "planner"
+
+
+def private(node: str, name: str) -> str:
+    """The absolute name of a node's private name ("~/engage" on can_bridge:
+    "/can_bridge/engage"), as a client elsewhere calls it (no namespace)."""
+    return f"/{node}/{name[2:]}" if name.startswith("~/") else name
 
 # The passenger's preference
 OPM_ACTIVE = "/opm/active"                  # std_msgs/Float64MultiArray, transient_local

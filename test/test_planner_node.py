@@ -181,9 +181,8 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     assert yaw_rate_over_v[third["v"] > 0.5].max() <= 1.0 / float(kv["turning_radius_m"]) * 1.05
 
     # a new route by the writable route_file: a file that is missing or not a route, or an
-    # empty name, is refused
-    # with the reason (the last trajectory stays); a good one is planned on at once, with its
-    # speed limit
+    # empty name, is refused with the reason (the last trajectory stays); a good one is
+    # planned on at once, with its speed limit
     def set_route(value):
         return client.call(SetParametersAtomically, "/planner/set_parameters_atomically",
                            SetParametersAtomically.Request(parameters=[

@@ -123,7 +123,7 @@ class _Plan:
 
 class PlannerNode(Node):
     def __init__(self) -> None:
-        super().__init__("planner")
+        super().__init__(topics.PLANNER_NODE)
         cfg = declare_from_config(self, DESCRIPTIONS, section="planner", ranges=RANGES,
                                   skip={"route_file"})
         default_route = defaults("planner")["route_file"]

@@ -632,11 +632,11 @@ class _Recorder:
         self._param_clients[topics.PREFERENCE_NODE] = n.create_client(
             SetParametersAtomically, f"/{topics.PREFERENCE_NODE}/set_parameters_atomically")
         from std_srvs.srv import Trigger
-        self._param_clients["planner"] = n.create_client(
-            SetParametersAtomically, "/planner/set_parameters_atomically")
-        self._engage = n.create_client(Trigger, f"/{topics.CAN_BRIDGE_NODE}/"
-                                                f"{topics.ENGAGE[2:]}")
-        self._lane = {d: n.create_client(Trigger, f"/{topics.LANE_CHANGE_NODE}/{name[2:]}")
+        self._param_clients[topics.PLANNER_NODE] = n.create_client(
+            SetParametersAtomically, f"/{topics.PLANNER_NODE}/set_parameters_atomically")
+        self._engage = n.create_client(Trigger, topics.private(topics.CAN_BRIDGE_NODE,
+                                                               topics.ENGAGE))
+        self._lane = {d: n.create_client(Trigger, topics.private(topics.LANE_CHANGE_NODE, name))
                       for d, name in (("left", topics.CHANGE_LEFT),
                                       ("right", topics.CHANGE_RIGHT))}
 
@@ -1081,7 +1081,6 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
     # the route goes to the planner once the car is engaged and calibrated: on
     # /planning/reference_path, or (speed limits) by its writable route_file; with the
     # lane_change node, the OPM is the trigger (the preference node starts last)
-    late_route_file = not by_path and not with_lane
     planner_params = dict(clock_params, route_file="", closed="false", end="stop",
                           diagnostics_period=0.5)
     lane_params = dict(clock_params, route_file=str(route), diagnostics_period=0.5)
@@ -1239,12 +1238,12 @@ def run_drive(route_file: str | os.PathLike, opm, *, imu_noise: float | None = N
         pause(calibration_s, "the estimator's calibration at standstill")
         if by_path:
             rec.publish_route(route_x, route_y)
-        elif late_route_file:
-            ok, why = rec.set_param("planner", "route_file", str(route))
+        elif with_lane:
+            start("preference", pref_params)
+        else:
+            ok, why = rec.set_param(topics.PLANNER_NODE, "route_file", str(route))
             if not ok:
                 raise DriveError(f"the planner refused route_file {route}: {why}")
-        else:
-            start("preference", pref_params)
         wait(lambda: bool(rec.trajectories), start_timeout_s, "the planned trajectory")
         t_traj, t_plan, cols = rec.trajectories[0]
         t0 = now()
