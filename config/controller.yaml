@@ -21,6 +21,14 @@ controller:
   accel_gain_range: [0.7, 1.3]     # -, theta clamped to this
   accel_gain_step: 0.01            # -, the map is rebuilt when theta moved this much
   accel_gain_max_std: 0.01         # -, adapt only once theta is known this well (1 sigma)
+  # ... and to its offset d: the car decelerates d m/s^2 more than the map says (more rolling
+  # resistance or drag than vehicle.yaml, a grade), so a request inside the OPM box stays
+  # inside it on the car (docs/controller.md, "Adaptive offset").
+  adapt_offset: true
+  accel_offset_limit_mps2: 0.3     # m/s^2, |d| used at most
+  accel_offset_max_std_mps2: 0.02  # m/s^2, use d only once known this well (1 sigma)
+  accel_offset_fade_speed_mps: 0.2 # m/s, d fades linearly to none at rest below this (the
+                                   # rolling resistance vanishes at rest)
   # A change of OPM while driving (the passenger's): the more lenient of the old and the new
   # OPM is in force until a trajectory received after the change has its transition (its
   # last stretch the new OPM's governors would clip) this much plan time behind the car;

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from opm_control.control import ControllerConfig, StateEstimator
+from opm_control.control.controller import Controller
 from opm_control.control.lateral import BicycleParams, LateralController
 from opm_control.control.sim import SimOptions, simulate
 from opm_control.opm import preset
@@ -93,12 +94,15 @@ def test_steering_lag_learnt_from_the_angle_sensor():
     assert 0.125 < lat.steering_lag <= tau + 0.005
 
 
-@pytest.fixture(scope="module")
-def turn():
+def _turn_route():
     g = R.integrate(R.straight(40) + R.turn(-90, 20, 10) + R.straight(30) + R.turn(90, 20, 10)
                     + R.straight(40), step=1.0)
-    route = Route.from_polyline(g["x"][::2], g["y"][::2])
-    return VelocityPlanner().plan(route, preset("aggressive"))
+    return Route.from_polyline(g["x"][::2], g["y"][::2])
+
+
+@pytest.fixture(scope="module")
+def turn():
+    return VelocityPlanner().plan(_turn_route(), preset("aggressive"))
 
 
 def test_understeer_learnt_in_the_first_corner(turn):
@@ -115,3 +119,48 @@ def test_understeer_learnt_in_the_first_corner(turn):
     assert e_off > 2 * e_on
     assert e_on < 5.0
     assert nominal < 3.0
+
+
+@pytest.fixture(scope="module")
+def resistance_runs():
+    """The turn route, road_test, a car with 1.5 x the drag area and rolling resistance: the
+    controller with and without the map offset, and without the car's pedal reports."""
+    opm = preset("road_test")
+    prof = VelocityPlanner().plan(_turn_route(), opm)
+    car = Mismatch(drag=1.5, rolling=1.5)
+    out = {}
+    for name, adapt, stale in (("on", True, None), ("off", False, None), ("blind", True, 0.0)):
+        cfg = ControllerConfig.load().with_(adapt_offset=adapt)
+        ctl = Controller(cfg, VehicleParams.load())
+        opt = SimOptions(mismatch=car, **({} if stale is None else
+                                          {"stale_from": stale, "stale_kinds": ("pedals",)}))
+        out[name] = (simulate(prof, opm, opt, config=cfg, controller=ctl), ctl)
+    return out
+
+
+
+def test_the_map_offset_is_the_cars_extra_resistance(resistance_runs):
+    """The estimator's offset d is the extra deceleration of the half more rolling resistance
+    and drag (0.059 + 0.004-0.012 m/s^2 at 6-10 m/s), and the controller's map carries it."""
+    p = VehicleParams.load()
+    rolling = 0.5 * p.resistance.rolling_coefficient * p.chassis.gravity
+    _, ctl = resistance_runs["on"]
+    assert rolling < ctl.lon.map.offset < rolling + 0.03
+
+
+def test_with_the_offset_the_car_keeps_to_the_plans_time(resistance_runs):
+    """Without the offset the speed loop makes up the extra resistance only once the car is
+    late (travel +4.9 % of the plan); with it +1.9 %, and no sample more outside the OPM."""
+    on, _ = resistance_runs["on"]
+    off, _ = resistance_runs["off"]
+    m_on, m_off = on.metrics(), off.metrics()
+    assert m_on["travel_time_pct"] < m_off["travel_time_pct"] - 1.5
+    assert m_on["travel_time_pct"] < 3.0
+    assert m_on["accel_pct"] >= m_off["accel_pct"]
+
+
+def test_without_pedal_reports_the_offset_is_not_used(resistance_runs):
+    """On the controller's own model of the pedals (nominal lags) d carries the lags'
+    transients: the map keeps no offset then."""
+    _, ctl = resistance_runs["blind"]
+    assert ctl.lon.map.offset == 0.0

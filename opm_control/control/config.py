@@ -37,6 +37,10 @@ class ControllerConfig:
     accel_gain_range: tuple[float, float] = (0.7, 1.3)
     accel_gain_step: float = 0.01         # rebuild the map when the gain moved this much
     accel_gain_max_std: float = 0.01      # adapt only once the estimate is this certain
+    adapt_offset: bool = True             # and its offset d (extra resistance, grade)
+    accel_offset_limit: float = 0.3       # m/s^2, |d| used at most
+    accel_offset_max_std: float = 0.02    # m/s^2: use d only once known this well
+    accel_offset_fade_speed: float = 0.2  # m/s: d fades linearly to none at rest below this
     opm_transition_margin_s: float = 0.5  # s of plan time after the new plan's transition
                                           # before a changed OPM replaces the lenient one
     safety_accel_margin: float = 0.3      # m/s^2: can.yaml's accel_margin_mps2 (rule 4)
@@ -218,6 +222,12 @@ class ControllerConfig:
             accel_gain_range=tuple(_list(top, "accel_gain_range", 2, "controller")),
             accel_gain_step=_num(top, "accel_gain_step", "controller", positive=True),
             accel_gain_max_std=_num(top, "accel_gain_max_std", "controller", positive=True),
+            adapt_offset=bool(top.get("adapt_offset", True)),
+            accel_offset_limit=_num(top, "accel_offset_limit_mps2", "controller", nonneg=True),
+            accel_offset_max_std=_num(top, "accel_offset_max_std_mps2", "controller",
+                                      positive=True),
+            accel_offset_fade_speed=_num(top, "accel_offset_fade_speed_mps", "controller",
+                                         positive=True),
             opm_transition_margin_s=_num(top, "opm_transition_margin_s", "controller",
                                          nonneg=True),
             safety_accel_margin=_num(top, "safety_accel_margin_mps2", "controller",

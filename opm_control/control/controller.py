@@ -236,11 +236,29 @@ class Controller:
         vp = self.vehicle_params
         ch = vp.chassis
         lmap = LongitudinalMap(replace(vp, chassis=replace(ch, mass=ch.mass / theta)))
+        lmap.offset, lmap.offset_speed = self.lon.map.offset, self.lon.map.offset_speed
         self.lon.map = lmap
         self.lon.mass = ch.mass / theta
         self.stop.map = lmap
 
     _theta = 1.0
+
+    def _adapt_offset(self, est: StateEstimate) -> None:
+        """Use the estimator's map offset d (the car decelerates d more than the map says:
+        more resistance than vehicle.yaml, a grade) in the longitudinal map, so a request
+        inside the OPM box is inside it on the car; the speed feedback then need not make up
+        for it (and does so only after the speed error has built up). Only while the car
+        reports its pedal positions: on the controller's model of them (nominal lags) a car
+        whose actuators lag more than the model puts the lag's transients into d (measured on
+        a real road with issue 12's mismatch: 160 samples below the OPM's deceleration and
+        226 above its acceleration with it, 145 and 0 without); the last value is kept."""
+        c = self.cfg
+        if (not c.adapt_offset or est.accel_offset_std > c.accel_offset_max_std
+                or est.throttle is None or est.brake is None):
+            return
+        lim = c.accel_offset_limit
+        self.lon.map.offset = min(max(est.accel_offset, -lim), lim)
+        self.lon.map.offset_speed = c.accel_offset_fade_speed
 
     def step(self, est: StateEstimate, t: float) -> ControlOutput:
         self._pedals_now = self.lon.pedal_state(None, None)
@@ -289,6 +307,7 @@ class Controller:
         if self._opm_target is not None and self.mode in (Mode.IDLE, Mode.STOPPED):
             self.set_opm(self._opm_target)          # at rest: the new OPM at once
         self._adapt_mass(est)
+        self._adapt_offset(est)
         stale = self.stale_reason(est)
         speed_ok = est.speed_age <= self.cfg.speed_timeout
         if speed_ok:

@@ -50,6 +50,8 @@ class StateEstimate:
     standstill: bool = False
     accel_gain: float = 1.0            # estimated m_nom / m (the map's effectiveness)
     accel_gain_std: float = 1.0        # its 1-sigma uncertainty
+    accel_offset: float = 0.0          # m/s^2, estimated extra deceleration d over the map's
+    accel_offset_std: float = 1.0      # its 1-sigma uncertainty
     pose_age: float = 0.0              # s since the last pose / speed / IMU measurement
     speed_age: float = 0.0
     imu_age: float = 0.0
@@ -599,5 +601,7 @@ class StateEstimator:
             brake=self.brake if reported else None, standstill=self.standstill,
             accel_gain=float(lon[5]),
             accel_gain_std=float(math.sqrt(max(self.lon.kf.P[5, 5], 0.0))),
+            accel_offset=float(lon[4]),
+            accel_offset_std=float(math.sqrt(max(self.lon.kf.P[4, 4], 0.0))),
             pose_age=t - self._t_pose,
             speed_age=t - self._t_speed, imu_age=t - self._t_imu)

@@ -75,6 +75,13 @@ class LongitudinalMap:
         self._f_drive = params.powertrain.max_drive_force
         self._p_drive = params.powertrain.max_power
         self._f_brake = params.brake.max_brake_force
+        # The controller's copy of the map may carry an estimated extra deceleration while
+        # moving (more rolling resistance or drag than vehicle.yaml says, a grade): m/s^2,
+        # full from offset_speed (m/s) up, fading linearly to none at rest; set by the
+        # controller (config/controller.yaml, accel_offset_*). The vehicle model's own map
+        # keeps it 0.
+        self.offset = 0.0
+        self.offset_speed = 1.0
 
     # -- forces ---------------------------------------------------------------------------------
     def max_drive_force(self, speed: float) -> float:
@@ -95,8 +102,12 @@ class LongitudinalMap:
         return self._aero_k * speed * abs(speed)
 
     def resistance(self, speed: float) -> float:
-        """Rolling + aerodynamic resistance while moving forward, N."""
-        return self._rolling + self.aero_force(speed)
+        """Rolling + aerodynamic resistance while moving forward, N (plus the controller's
+        estimated offset, if any)."""
+        r = self._rolling + self.aero_force(speed)
+        if self.offset:
+            r += self._mass * self.offset * min(max(speed, 0.0) / self.offset_speed, 1.0)
+        return r
 
     # -- maps -----------------------------------------------------------------------------------
     def accel_for_pedals(self, throttle: float, brake: float, speed: float) -> float:
