@@ -145,6 +145,17 @@ longitudinal:
   proportional_braking: true
   tau_throttle_s: 0.6              # s, the controller's model of the powertrain lag
   tau_brake_s: 0.25                # s, of the brake lag
+  # Learn both lags online from the commands and the car's pedal reports (control/lag.py: a
+  # bank of first-order models, one per factor x the lag above, scored over windows of the
+  # drive) and use the estimates instead (within the bank's factors). Needs the car's
+  # pedal positions (the controller node's use_pedal_feedback); without them nothing changes.
+  adapt_lags: true
+  lag_factors: [0.6, 0.75, 0.9, 1.0, 1.1, 1.25, 1.4, 1.6, 1.8, 2.1, 2.5]
+  lag_window_s: 1.0                # s per scored window (its start re-anchored to the report)
+  lag_excitation: 0.02             # -, a window counts when |command - position| exceeds this
+  lag_forget: 0.97                 # -, score kept per scored window
+  lag_min_windows: 8               # scored windows before an estimate is used
+  lag_contrast: 0.5                # -, the best score must be below this share of the mean
   dead_time_s: 0.0                 # s, extra actuator delay the feed-forward looks ahead by
   accel_margin: 0.015              # -, the governor keeps the request inside OPM * (1 - this)
   jerk_margin: 0.03                # -, and its rate inside OPM jerk * (1 - this)

@@ -132,6 +132,13 @@ class ControllerConfig:
             fb_limit=_num(lon, "feedback_limit_mps2", "longitudinal", nonneg=True),
             tau_throttle=_num(lon, "tau_throttle_s", "longitudinal", positive=True),
             tau_brake=_num(lon, "tau_brake_s", "longitudinal", positive=True),
+            adapt_lags=bool(lon.get("adapt_lags", True)),
+            lag_factors=_factors(lon, "lag_factors", "longitudinal"),
+            lag_window_s=_num(lon, "lag_window_s", "longitudinal", positive=True),
+            lag_excitation=_num(lon, "lag_excitation", "longitudinal", positive=True),
+            lag_forget=_num(lon, "lag_forget", "longitudinal", positive=True),
+            lag_min_windows=int(_num(lon, "lag_min_windows", "longitudinal", positive=True)),
+            lag_contrast=_num(lon, "lag_contrast", "longitudinal", positive=True),
             dead_time=_num(lon, "dead_time_s", "longitudinal", nonneg=True),
             accel_margin=_num(lon, "accel_margin", "longitudinal", nonneg=True),
             jerk_margin=_num(lon, "jerk_margin", "longitudinal", nonneg=True),
@@ -262,6 +269,17 @@ def _num(sec, key, where, positive=False, nonneg=False) -> float:
 
 def _list(sec, key, n, where) -> list[float]:
     return numbers(sec, key, n, where, ControllerConfigError)
+
+
+def _factors(sec, key, where) -> tuple[float, ...]:
+    """An ascending list of at least 3 positive numbers (a bank of candidate factors)."""
+    v = sec.get(key) if isinstance(sec, Mapping) else None
+    if (not isinstance(v, list) or len(v) < 3
+            or not all(isinstance(x, (int, float)) and math.isfinite(x) and x > 0 for x in v)
+            or any(b <= a for a, b in zip(v, v[1:]))):
+        raise ControllerConfigError(f"{where}.{key}: must be an ascending list of at least 3 "
+                                    f"positive numbers, got {v!r}")
+    return tuple(float(x) for x in v)
 
 
 __all__ = ["ControllerConfig", "ControllerConfigError", "CONTROLLER_CONFIG_FILE"]

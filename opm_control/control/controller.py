@@ -22,6 +22,7 @@ from ..vehicle.model import LongitudinalMap
 from ..vehicle.params import VehicleParams
 from .config import ControllerConfig
 from .estimator import StateEstimate
+from .lag import LagEstimator, LagEstimatorConfig
 from .lateral import BicycleParams, LateralController, steady_cornering
 from .longitudinal import LongitudinalController, StopLaw
 from .reference import PlanClock, Reference
@@ -73,6 +74,12 @@ class Controller:
         self.lat = LateralController(self.bike, self.cfg.lateral, self.dt)
         self.lon = LongitudinalController(self.map, self.bike, self.cfg.longitudinal, self.dt)
         self.stop = StopLaw(self.map, self.cfg.longitudinal, self.dt, self.lon)
+        lc = self.cfg.longitudinal
+        lag_cfg = LagEstimatorConfig(factors=lc.lag_factors, window_s=lc.lag_window_s,
+                                     excitation=lc.lag_excitation, forget=lc.lag_forget,
+                                     min_windows=lc.lag_min_windows, contrast=lc.lag_contrast)
+        self.lags = (LagEstimator(lc.tau_throttle, lag_cfg), LagEstimator(lc.tau_brake, lag_cfg))
+        self._sent: tuple[float, float] | None = None     # the last period's pedal commands
         self.opm = None
         self.ref: Reference | None = None
         self.clock: PlanClock | None = None
@@ -260,14 +267,33 @@ class Controller:
         self.lon.map.offset = min(max(est.accel_offset, -lim), lim)
         self.lon.map.offset_speed = c.accel_offset_fade_speed
 
+    def _adapt_lags(self, est: StateEstimate, t: float) -> None:
+        """Learn the pedals' lags from the last period's commands and the car's reports
+        (control/lag.py) and, once each is known, use it in the longitudinal law: a brake that
+        lags 1.5 x its model is otherwise commanded 1.5 x too late at every plan corner, and
+        the law's jerk and box governors, which predict the pedals through the lags, are off
+        by as much."""
+        if not self.cfg.longitudinal.adapt_lags:
+            return
+        if self._sent is not None:
+            self.lags[0].update(t, self._sent[0], est.throttle)
+            self.lags[1].update(t, self._sent[1], est.brake)
+        tau_t, tau_b = self.lags[0].estimate(), self.lags[1].estimate()
+        if tau_t is not None:
+            self.lon.tau_t = tau_t
+        if tau_b is not None:
+            self.lon.tau_b = tau_b
+
     def step(self, est: StateEstimate, t: float) -> ControlOutput:
         self._pedals_now = self.lon.pedal_state(None, None)
+        self._adapt_lags(est, t)
         if self._opm_target is not None and self._opm_change_t is None:
             self._opm_change_t = t
         out = self._step(est, t)
         self._keep_to_safety_layer(out, est, t)
         # the controller's model of the pedal positions follows every command it sends
         self.lon.commanded(out.throttle, out.brake)
+        self._sent = (out.throttle, out.brake)
         return out
 
     def _keep_to_safety_layer(self, out: ControlOutput, est: StateEstimate, t: float) -> None:
@@ -391,7 +417,9 @@ class Controller:
         lo = self.lon.step(ref, t_p, clock.rate, est.speed, self.opm, est.throttle, est.brake,
                            est.a_x, catchup_opm=self._opm_target)
         dbg = {"t_plan": t_p, "clock_rate": clock.rate, "s": proj.s, **ldbg, **lo.debug,
-               "opm_lenient": float(self._opm_target is not None), "accel_gain": self._theta}
+               "opm_lenient": float(self._opm_target is not None), "accel_gain": self._theta,
+               "accel_offset": self.lon.map.offset, "tau_throttle": self.lon.tau_t,
+               "tau_brake": self.lon.tau_b}
         return ControlOutput(steer, lo.throttle, lo.brake, lo.accel_request, Mode.TRACKING,
                              False, "", dbg)
 

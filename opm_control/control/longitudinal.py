@@ -33,6 +33,13 @@ class LongitudinalConfig:
     fb_limit: float = 0.6           # m/s^2, feedback clamp
     tau_throttle: float = 0.6       # s, the controller's model of the powertrain lag
     tau_brake: float = 0.25         # s, of the brake lag
+    adapt_lags: bool = True         # learn both lags online (control/lag.py, Controller)
+    lag_factors: tuple = (0.6, 0.75, 0.9, 1.0, 1.1, 1.25, 1.4, 1.6, 1.8, 2.1, 2.5)
+    lag_window_s: float = 1.0
+    lag_excitation: float = 0.02
+    lag_forget: float = 0.97
+    lag_min_windows: int = 8
+    lag_contrast: float = 0.5
     dead_time: float = 0.0          # s, extra actuator delay the feed-forward looks ahead by
     accel_margin: float = 0.02      # relative: the governor keeps a inside OPM * (1 - margin)
     jerk_margin: float = 0.03       # relative: and its rate inside OPM jerk * (1 - margin)
@@ -89,6 +96,9 @@ class LongitudinalController:
     def __init__(self, lmap, params: BicycleParams, config: LongitudinalConfig, dt: float):
         self.map, self.p, self.cfg, self.dt = lmap, params, config, dt
         self.mass = params.mass
+        # the actuators' lags the law assumes: the configured ones, or the Controller's online
+        # estimates of them (adapt_lags)
+        self.tau_t, self.tau_b = config.tau_throttle, config.tau_brake
         self.reset()
 
     def reset(self) -> None:
@@ -105,8 +115,8 @@ class LongitudinalController:
         pedal positions. A model that only ran while tracking took the held brake for
         released and pulled against it at the departure."""
         cfg, dt = self.cfg, self.dt
-        self._model_thr += (throttle - self._model_thr) * (1.0 - math.exp(-dt / cfg.tau_throttle))
-        self._model_brk += (brake - self._model_brk) * (1.0 - math.exp(-dt / cfg.tau_brake))
+        self._model_thr += (throttle - self._model_thr) * (1.0 - math.exp(-dt / self.tau_t))
+        self._model_brk += (brake - self._model_brk) * (1.0 - math.exp(-dt / self.tau_b))
 
     def pedal_state(self, thr_act: float | None, brk_act: float | None) -> tuple[float, float]:
         """Actual pedal positions: the car's feedback, else the controller's model."""
@@ -125,7 +135,7 @@ class LongitudinalController:
         cfg, lmap, dt = self.cfg, self.map, self.dt
         thr0, brk0 = self.pedal_state(thr_act, brk_act)
         f_b = lmap.brake_force(brk0)
-        ready = f_b <= cfg.depart_release * self.mass * opm.j_x_max * cfg.tau_brake
+        ready = f_b <= cfg.depart_release * self.mass * opm.j_x_max * self.tau_b
         # the preload is reached within a few steps (the throttle lags 0.6 s): the command
         # that takes the lag half way there in one period (the reported position is up to a
         # period old), never more than the pedal map allows for a_x_max (the safety layer's
@@ -133,7 +143,7 @@ class LongitudinalController:
         f_max = lmap.max_drive_force(0.0)
         f_pre = cfg.depart_preload * lmap.rolling_force()
         f_now = thr0 * f_max
-        e = 1.0 - math.exp(-dt / cfg.tau_throttle)
+        e = 1.0 - math.exp(-dt / self.tau_t)
         f_cmd = f_now + 0.5 * (f_pre - f_now) / e
         f_cap = self.mass * opm.a_x_max * (1.0 - cfg.accel_margin) + lmap.rolling_force()
         thr = min(max(f_cmd, 0.0), f_cap) / f_max
@@ -164,7 +174,7 @@ class LongitudinalController:
         the throttle takes up (None: what is left one throttle lag later, exp(-tau_t/tau_b)).
         Returns (throttle, brake, regime, jerk_limited, box_limited)."""
         cfg, m, lmap = self.cfg, self.mass, self.map
-        tau_t, tau_b = cfg.tau_throttle, cfg.tau_brake
+        tau_t, tau_b = self.tau_t, self.tau_b
         if cfg.dead_time > 0.0:
             scale_t, scale_b = tau_t / (tau_t + cfg.dead_time), tau_b / (tau_b + cfg.dead_time)
         else:
@@ -177,14 +187,14 @@ class LongitudinalController:
         fb_max = lmap.brake_force(1.0)
         if f_brk >= 0.0 and f_thr > 0.0:
             regime = "throttle"
-            share = math.exp(-tau_t / cfg.tau_brake) if brake_left is None else brake_left
+            share = math.exp(-tau_t / self.tau_b) if brake_left is None else brake_left
             f_brake_left = brk0 * fb_max * share
             thr = (f_thr + f_brake_left) / lmap.max_drive_force(v_t)
             brk = 0.0
         else:
             # braking, or between the throttle's release and the brake's onset: the brake also
             # takes up what the released throttle will still be driving then
-            f_drive_left = thr0 * fmax_v * math.exp(-tau_b / cfg.tau_throttle)
+            f_drive_left = thr0 * fmax_v * math.exp(-tau_b / self.tau_t)
             regime = "brake" if f_brk < 0.0 else "release"
             thr = 0.0
             brk = max(f_drive_left - f_brk, 0.0) / fb_max
@@ -252,14 +262,14 @@ class LongitudinalController:
         thr0, brk0 = self.pedal_state(thr_act, brk_act)
         lo = opm.a_x_min * (1.0 - cfg.accel_margin) if a_lo is None else a_lo
         hi = opm.a_x_max * (1.0 - cfg.accel_margin)
-        ht, hb = cfg.tau_throttle + cfg.dead_time, cfg.tau_brake + cfg.dead_time
+        ht, hb = self.tau_t + cfg.dead_time, self.tau_b + cfg.dead_time
         a_t = min(max(a_now + rate * ht, lo), hi)
         a_b = min(max(a_now + rate * hb, lo), hi)
         v_t = max(v + a_now * ht, 0.0)
         v_b = max(v + a_now * hb, 0.0)
         thr, brk, regime, _, _ = self.allocate(a_t, v_t, 0.0, a_b, v_b, 0.0, v, a_now, thr0,
                                                brk0, lo, hi, -jerk, jerk,
-                                               brake_left=1.0 - ht / cfg.tau_brake)
+                                               brake_left=1.0 - ht / self.tau_b)
         return thr, brk, regime
 
     def lateral_governor(self, ref, s: float, v: float, opm, a_plan: float) -> float:
@@ -328,8 +338,8 @@ class LongitudinalController:
         best = 1.0
         for h in self._H:
             vh = max(v + a_plan * h, 0.0)
-            e_t = math.exp(-h / cfg.tau_throttle)
-            f_brk = brk0 * lmap.brake_force(1.0) * math.exp(-h / cfg.tau_brake)
+            e_t = math.exp(-h / self.tau_t)
+            f_brk = brk0 * lmap.brake_force(1.0) * math.exp(-h / self.tau_b)
             thr_ok = (a_hi * m + lmap.resistance(vh) + f_brk) / lmap.max_drive_force(vh)
             u = (thr_ok - thr0 * e_t) / (1.0 - e_t)
             best = min(best, u)
@@ -342,8 +352,8 @@ class LongitudinalController:
         best = 1.0
         for h in self._H:
             vh = max(v + a_plan * h, 0.0)
-            e_b = math.exp(-h / cfg.tau_brake)
-            f_drv = thr0 * lmap.max_drive_force(vh) * math.exp(-h / cfg.tau_throttle)
+            e_b = math.exp(-h / self.tau_b)
+            f_drv = thr0 * lmap.max_drive_force(vh) * math.exp(-h / self.tau_t)
             brk_ok = (f_drv - lmap.resistance(vh) - a_lo * m) / fbm
             u = (brk_ok - brk0 * e_b) / (1.0 - e_b)
             best = min(best, u)
@@ -376,7 +386,7 @@ class LongitudinalController:
         lo = opm.a_x_min * (1.0 - cfg.accel_margin)
         hi = opm.a_x_max * (1.0 - cfg.accel_margin)
         # the plan ahead by each pedal's lag (and the dead time)
-        tau_t, tau_b = cfg.tau_throttle, cfg.tau_brake
+        tau_t, tau_b = self.tau_t, self.tau_b
         pt_t = ref.at_time(t_plan + rate * (tau_t + cfg.dead_time))
         pt_b = ref.at_time(t_plan + rate * (tau_b + cfg.dead_time))
         dv = v - now["v"]
