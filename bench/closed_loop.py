@@ -207,7 +207,8 @@ def _worker_init() -> None:
 
 
 def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True,
-          domain_id: int | None = None, record: Path | None = None) -> dict:
+          domain_id: int | None = None, record: Path | None = None,
+          pedal_feedback: bool = False) -> dict:
     """One run; a drive that never left the start (a stop or a disengagement before the car
     moved: see the report of the attempt) is tried again, up to retries times, and every
     failed attempt is listed in the run's failed_attempts. record: the drive's figures
@@ -226,6 +227,8 @@ def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True,
     node_params = dict(NODE_PARAMS)
     if mismatch is not None:
         node_params["mock_vehicle"] = mismatch_node_params(mismatch)
+    if pedal_feedback:
+        node_params["controller"] = {"use_pedal_feedback": "true"}
     failed: list[str] = []
     for attempt in range(retries + 1):
         try:
@@ -484,6 +487,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="N CPU-bound busy loops beside the drives for the whole bench "
                          "(issue 18: 'with one CPU-bound process beside it'); their CPU "
                          "seconds are in the output's \"load\"")
+    ap.add_argument("--pedal-feedback", action="store_true",
+                    help="the controller with use_pedal_feedback (the car's pedal positions "
+                         "to its estimator and its longitudinal law: the map offset and the "
+                         "pedals' lags are learnt only from them)")
     ap.add_argument("--retries", type=int, default=1,
                     help="times a drive that never left the start is tried again (default 1)")
     args = ap.parse_args(argv)
@@ -505,7 +512,7 @@ def main(argv: list[str] | None = None) -> int:
         base = int(os.environ["ROS_DOMAIN_ID"])
         record = Path(args.record).resolve() if args.record else None
         futures = {pool.submit(drive, spec, work, _log, args.retries, not args.real_time,
-                               _domain(base, i), record): i
+                               _domain(base, i), record, args.pedal_feedback): i
                    for i, spec in enumerate(plan)}
         try:
             for fut in concurrent.futures.as_completed(futures):
@@ -529,7 +536,8 @@ def main(argv: list[str] | None = None) -> int:
     out = [run_record(r, EXTRA) for r in results]
     judged = args.real_roads or args.mismatch
     if args.json:
-        doc = {"runs": out, "wall_s": round(time.monotonic() - t0, 1), "work_dir": str(work)}
+        doc = {"runs": out, "wall_s": round(time.monotonic() - t0, 1), "work_dir": str(work),
+               "pedal_feedback": args.pedal_feedback}
         if load_figures is not None:
             doc["load"] = load_figures
         print(json.dumps(clean(doc), indent=1, default=str))
