@@ -27,6 +27,8 @@ controller:
   adapt_offset: true
   accel_offset_limit_mps2: 0.3     # m/s^2, |d| used at most
   accel_offset_max_std_mps2: 0.02  # m/s^2, use d only once known this well (1 sigma)
+  accel_offset_min_speed_mps: 2.0  # m/s, and take it up only above this: near rest the map
+                                   # does not hold (a held brake, the rolling resistance going)
   accel_offset_fade_speed_mps: 0.2 # m/s, d fades linearly to none at rest below this (the
                                    # rolling resistance vanishes at rest)
   # A change of OPM while driving (the passenger's): the more lenient of the old and the new

@@ -40,6 +40,7 @@ class ControllerConfig:
     adapt_offset: bool = True             # and its offset d (extra resistance, grade)
     accel_offset_limit: float = 0.3       # m/s^2, |d| used at most
     accel_offset_max_std: float = 0.02    # m/s^2: use d only once known this well
+    accel_offset_min_speed: float = 2.0   # m/s: and taken up only above this
     accel_offset_fade_speed: float = 0.2  # m/s: d fades linearly to none at rest below this
     opm_transition_margin_s: float = 0.5  # s of plan time after the new plan's transition
                                           # before a changed OPM replaces the lenient one
@@ -233,6 +234,8 @@ class ControllerConfig:
             accel_offset_limit=_num(top, "accel_offset_limit_mps2", "controller", nonneg=True),
             accel_offset_max_std=_num(top, "accel_offset_max_std_mps2", "controller",
                                       positive=True),
+            accel_offset_min_speed=_num(top, "accel_offset_min_speed_mps", "controller",
+                                        nonneg=True),
             accel_offset_fade_speed=_num(top, "accel_offset_fade_speed_mps", "controller",
                                          positive=True),
             opm_transition_margin_s=_num(top, "opm_transition_margin_s", "controller",

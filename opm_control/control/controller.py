@@ -258,10 +258,17 @@ class Controller:
         reports its pedal positions: on the controller's model of them (nominal lags) a car
         whose actuators lag more than the model puts the lag's transients into d (measured on
         a real road with issue 12's mismatch: 160 samples below the OPM's deceleration and
-        226 above its acceleration with it, 145 and 0 without); the last value is kept."""
+        226 above its acceleration with it, 145 and 0 without); the last value is kept.
+        It is not taken up below accel_offset_min_speed: near rest (a held brake, the rolling
+        resistance vanishing) the map does not hold, and the estimate there at the end of a
+        stop (d -0.32 against 0.11 while driving; rural road, issue 12's car) went into the
+        stop's last metres. (theta is left as it was: gated alike, it came later at the
+        departure and a 20 % heavier car with 50 ms dead time took 4.7 % longer than its plan
+        instead of under 4 %, test_control_closed_loop.)"""
         c = self.cfg
         if (not c.adapt_offset or est.accel_offset_std > c.accel_offset_max_std
-                or est.throttle is None or est.brake is None):
+                or est.throttle is None or est.brake is None
+                or est.vx < c.accel_offset_min_speed):
             return
         lim = c.accel_offset_limit
         self.lon.map.offset = min(max(est.accel_offset, -lim), lim)
