@@ -11,8 +11,9 @@ switch on misses item 3's / item 4's goals.
 
 Unlike the multi-process stack (whose controller node runs without the car's pedal reports
 by default, `use_pedal_feedback`), the in-process car reports its pedal positions to the
-estimator, 0 ms late. Each route runs under its manifest's preset; the planner as the node
-plans (jerk_margin 0.08, the car's steering limits). The lateral error is against the
+estimator, 0 ms late. Each route runs under its manifest's preset; the planner with the
+node's jerk_margin and steering limits (config/params.yaml), capped at 130 km/h as
+bench/planner.py caps the real-road set (V_MAX). The lateral error is against the
 localization (the point the controller is told is the CG, docs/controller.md "What the
 lateral goal means with a biased pose").
 """
@@ -28,6 +29,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+#: the speed cap over the roads' own limits, bench/planner.py's for the real-road set (the
+#: planner node's v_max_kmh default is 50 km/h: the motorway routes are planned faster here)
+V_MAX = 130.0 / 3.6
 #: issue 12 items 3 and 4, the same goals for the car as modelled and the car unlike it
 GOALS = {"accel_pct": 99.0, "jerk_pct": 99.0, "lateral_loc_max_cm": 5.0,
          "lateral_loc_rms_cm": 2.0, "travel_vs_plan_pct": 2.0}
@@ -39,14 +43,15 @@ def one(job: tuple[str, str, str, bool, str, bool]) -> dict:
     from opm_control.control.sim import SimOptions, simulate
     from opm_control.opm import preset
     from opm_control.planning.route import Route
-    from opm_control.planning.vehicle_limits import default_steering_limits
+    from opm_control.planning.vehicle_limits import planner_parameters, steering_limits
     from opm_control.planning.velocity import PlannerConfig, VelocityPlanner
     from opm_control.vehicle.mismatch import Mismatch
     name, csv, preset_name, closed, mismatch, switch, value = job
     opm = preset(preset_name)
     route = Route.from_csv(csv, closed=closed)
-    planner = VelocityPlanner(PlannerConfig(v_max=130.0 / 3.6, jerk_margin=0.08,
-                                            steering=default_steering_limits()))
+    node = planner_parameters()
+    planner = VelocityPlanner(PlannerConfig(v_max=V_MAX, jerk_margin=float(node["jerk_margin"]),
+                                            steering=steering_limits(planner=node)))
     prof = planner.plan(route, opm)
     cfg = ControllerConfig.load().with_(**{switch: value})
     t0 = time.perf_counter()

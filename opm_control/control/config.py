@@ -11,6 +11,7 @@ import yaml
 from ..config_fields import number, numbers, section
 from ..paths import config_path
 from .estimator import EstimatorConfig
+from .lag import LagEstimatorConfig
 from .lateral import LateralConfig
 from .longitudinal import LongitudinalConfig
 
@@ -134,12 +135,13 @@ class ControllerConfig:
             tau_throttle=_num(lon, "tau_throttle_s", "longitudinal", positive=True),
             tau_brake=_num(lon, "tau_brake_s", "longitudinal", positive=True),
             adapt_lags=bool(lon.get("adapt_lags", True)),
-            lag_factors=_factors(lon, "lag_factors", "longitudinal"),
-            lag_window_s=_num(lon, "lag_window_s", "longitudinal", positive=True),
-            lag_excitation=_num(lon, "lag_excitation", "longitudinal", positive=True),
-            lag_forget=_num(lon, "lag_forget", "longitudinal", positive=True),
-            lag_min_windows=int(_num(lon, "lag_min_windows", "longitudinal", positive=True)),
-            lag_contrast=_num(lon, "lag_contrast", "longitudinal", positive=True),
+            lags=LagEstimatorConfig(
+                factors=_factors(lon, "lag_factors", "longitudinal"),
+                window_s=_num(lon, "lag_window_s", "longitudinal", positive=True),
+                excitation=_num(lon, "lag_excitation", "longitudinal", positive=True),
+                forget=_num(lon, "lag_forget", "longitudinal", positive=True),
+                min_windows=int(_num(lon, "lag_min_windows", "longitudinal", positive=True)),
+                contrast=_num(lon, "lag_contrast", "longitudinal", positive=True)),
             dead_time=_num(lon, "dead_time_s", "longitudinal", nonneg=True),
             accel_margin=_num(lon, "accel_margin", "longitudinal", nonneg=True),
             jerk_margin=_num(lon, "jerk_margin", "longitudinal", nonneg=True),

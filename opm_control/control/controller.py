@@ -22,7 +22,7 @@ from ..vehicle.model import LongitudinalMap
 from ..vehicle.params import VehicleParams
 from .config import ControllerConfig
 from .estimator import StateEstimate
-from .lag import LagEstimator, LagEstimatorConfig
+from .lag import LagEstimator
 from .lateral import BicycleParams, LateralController, steady_cornering
 from .longitudinal import LongitudinalController, StopLaw
 from .reference import PlanClock, Reference
@@ -74,11 +74,9 @@ class Controller:
         self.lat = LateralController(self.bike, self.cfg.lateral, self.dt)
         self.lon = LongitudinalController(self.map, self.bike, self.cfg.longitudinal, self.dt)
         self.stop = StopLaw(self.map, self.cfg.longitudinal, self.dt, self.lon)
+        self.map.offset_speed = self.cfg.accel_offset_fade_speed
         lc = self.cfg.longitudinal
-        lag_cfg = LagEstimatorConfig(factors=lc.lag_factors, window_s=lc.lag_window_s,
-                                     excitation=lc.lag_excitation, forget=lc.lag_forget,
-                                     min_windows=lc.lag_min_windows, contrast=lc.lag_contrast)
-        self.lags = (LagEstimator(lc.tau_throttle, lag_cfg), LagEstimator(lc.tau_brake, lag_cfg))
+        self.lags = (LagEstimator(lc.tau_throttle, lc.lags), LagEstimator(lc.tau_brake, lc.lags))
         self._sent: tuple[float, float] | None = None     # the last period's pedal commands
         self.opm = None
         self.ref: Reference | None = None
@@ -272,7 +270,6 @@ class Controller:
             return
         lim = c.accel_offset_limit
         self.lon.map.offset = min(max(est.accel_offset, -lim), lim)
-        self.lon.map.offset_speed = c.accel_offset_fade_speed
 
     def _adapt_lags(self, est: StateEstimate, t: float) -> None:
         """Learn the pedals' lags from the last period's commands and the car's reports

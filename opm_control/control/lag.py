@@ -41,16 +41,12 @@ class LagEstimator:
 
     def __init__(self, tau_nominal: float, config: LagEstimatorConfig | None = None):
         self.cfg = config or LagEstimatorConfig()
-        self.tau_nominal = float(tau_nominal)
-        self.taus = self.tau_nominal * np.asarray(self.cfg.factors, dtype=float)
+        self.taus = float(tau_nominal) * np.asarray(self.cfg.factors, dtype=float)
         self.score = np.zeros(len(self.taus))
         self.windows = 0
         self._model: np.ndarray | None = None
         self._t0 = self._t = 0.0
         self._excited = False
-
-    def reset_window(self) -> None:
-        self._model = None
 
     def update(self, t: float, command: float, position: float | None) -> None:
         if position is None or not math.isfinite(position):

@@ -18,10 +18,11 @@ the held brake before the plan starts. No rclpy.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from .lag import LagEstimatorConfig
 from .lateral import BicycleParams, steady_cornering
 
 
@@ -34,12 +35,7 @@ class LongitudinalConfig:
     tau_throttle: float = 0.6       # s, the controller's model of the powertrain lag
     tau_brake: float = 0.25         # s, of the brake lag
     adapt_lags: bool = True         # learn both lags online (control/lag.py, Controller)
-    lag_factors: tuple = (0.6, 0.75, 0.9, 1.0, 1.1, 1.25, 1.4, 1.6, 1.8, 2.1, 2.5)
-    lag_window_s: float = 1.0
-    lag_excitation: float = 0.02
-    lag_forget: float = 0.97
-    lag_min_windows: int = 8
-    lag_contrast: float = 0.5
+    lags: LagEstimatorConfig = field(default_factory=LagEstimatorConfig)
     dead_time: float = 0.0          # s, extra actuator delay the feed-forward looks ahead by
     accel_margin: float = 0.02      # relative: the governor keeps a inside OPM * (1 - margin)
     jerk_margin: float = 0.03       # relative: and its rate inside OPM jerk * (1 - margin)

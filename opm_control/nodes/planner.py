@@ -143,7 +143,7 @@ class PlannerNode(Node):
         self._planner = VelocityPlanner(PlannerConfig(ds=float(cfg["ds"]),
                                                       v_max=float(cfg["v_max_kmh"]) * KMH,
                                                       jerk_margin=float(cfg["jerk_margin"]),
-                                                      steering=steering_limits(planner=cfg)))
+                                                      steering=self._steering))
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._route: Route | None = None

@@ -77,9 +77,9 @@ class LongitudinalMap:
         self._f_brake = params.brake.max_brake_force
         # The controller's copy of the map may carry an estimated extra deceleration while
         # moving (more rolling resistance or drag than vehicle.yaml says, a grade): m/s^2,
-        # full from offset_speed (m/s) up, fading linearly to none at rest; set by the
+        # full from offset_speed (m/s) up, fading linearly to none at rest; both set by the
         # controller (config/controller.yaml, accel_offset_*). The vehicle model's own map
-        # keeps it 0.
+        # keeps offset 0.
         self.offset = 0.0
         self.offset_speed = 1.0
 
