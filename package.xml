@@ -31,13 +31,14 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-can</exec_depend>
-  <!-- Not every rosdep database knows the next five keys; `pip install -r requirements.txt`
+  <!-- Not every rosdep database knows the next six keys; `pip install -r requirements.txt`
        gives the pinned versions (see README). -->
   <exec_depend>python3-casadi</exec_depend>
   <exec_depend>python3-filterpy</exec_depend>
   <exec_depend>python3-cantools</exec_depend>
   <exec_depend>python3-mcap</exec_depend>
   <exec_depend>python3-mcap-ros2-support</exec_depend>
+  <exec_depend>python3-rosbags</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

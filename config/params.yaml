@@ -10,6 +10,9 @@ opm_preference:
     restore_last: true
     # Empty: $ROS_HOME/opm_control/preference.yaml (ROS_HOME defaults to ~/.ros).
     state_file: ""
+    # The passenger's own presets (`pref learn DRIVE --name NAME`), validated at load; a
+    # corrupt file is reported and ignored. Empty: user_presets.yaml beside state_file.
+    user_presets_file: ""
     # Empty: config/opm_presets.yaml of this package.
     presets_file: ""
     # Seconds between /diagnostics messages.

@@ -36,6 +36,10 @@ DESCRIPTIONS: dict[str, str] = {
 }
 #: Name of a preference that is not one of the presets.
 CUSTOM = "custom"
+#: The paper's driving styles on its G-G diagram (Bae et al. 2019, Fig. 2), presets of
+#: config/opm_presets.yaml: drawn on the drive's G-G figure (tools/plots.py), and the styles
+#: a learnt OPM is said to be closest to (learn.py).
+PAPER_STYLES = ("public_transport", "normal", "aggressive", "extremely_aggressive")
 
 PRESETS_FILE = "opm_presets.yaml"
 

@@ -37,3 +37,14 @@ def share_dir() -> Path:
 def config_path(name: str) -> Path:
     """A file under config/, e.g. config_path('opm_presets.yaml')."""
     return share_dir() / "config" / name
+
+
+def checkout_config_path(name: str) -> Path:
+    """A file under config/, the checkout's when this code runs from a source checkout that
+    has it (so that code and settings match while an older install sits on the ament prefix),
+    else config_path(name)."""
+    top = Path(__file__).resolve().parent.parent
+    path = top / "config" / name
+    if (top / "package.xml").is_file() and path.is_file():
+        return path
+    return config_path(name)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -102,17 +103,14 @@ def default_state_file() -> Path:
     return Path(ros_home) / "opm_control" / "preference.yaml"
 
 
-def save_state(path: Path, pref: Preference) -> None:
-    """Write atomically (temporary file + rename), so a crash never leaves half a file."""
+def _write_atomically(path: Path, header: str, doc: dict) -> None:
+    """Write YAML atomically (temporary file + rename), so a crash never leaves half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"version": STATE_VERSION, "preset": pref.name,
-           "values": dict(zip(FIELDS, pref.opm.as_tuple())),
-           "saved_at": datetime.now(timezone.utc).isoformat(timespec="seconds")}
-    fd, tmp = tempfile.mkstemp(prefix=".preference.", dir=str(path.parent))
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", dir=str(path.parent))
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write("# Last preference accepted by the opm_preference node. Safe to delete.\n")
+            f.write(header)
             yaml.safe_dump(doc, f, sort_keys=False)
             f.flush()
             os.fsync(f.fileno())
@@ -123,6 +121,14 @@ def save_state(path: Path, pref: Preference) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def save_state(path: Path, pref: Preference) -> None:
+    doc = {"version": STATE_VERSION, "preset": pref.name,
+           "values": dict(zip(FIELDS, pref.opm.as_tuple())),
+           "saved_at": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    _write_atomically(path, "# Last preference accepted by the opm_preference node. Safe to "
+                      "delete.\n", doc)
 
 
 def load_state(path: Path, presets: Mapping[str, Preset], limits: Limits | None = None
@@ -155,3 +161,83 @@ def load_state(path: Path, presets: Mapping[str, Preset], limits: Limits | None 
         return resolve_request(placeholder, request, presets, limits)
     except RequestError as exc:
         raise StateFileError(f"{path}: {exc}") from exc
+
+
+# -- user presets ---------------------------------------------------------------------------
+USER_PRESETS_VERSION = 1
+#: a user preset's name: a letter, then letters, digits, '_' or '-' (at most 40)
+USER_PRESET_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_-]{0,39}$")
+
+
+def default_user_presets_file(state_file: Path | None = None) -> Path:
+    """user_presets.yaml in the preference node's state folder (beside its state file)."""
+    return Path(state_file or default_state_file()).parent / "user_presets.yaml"
+
+
+def check_user_preset_name(name: object, builtin: Mapping[str, Preset]) -> str:
+    """``name`` if it can name a user preset; RequestError with the reason otherwise."""
+    if not isinstance(name, str) or not USER_PRESET_NAME.match(name):
+        raise RequestError(f"name: {name!r} is not a preset name (a letter, then letters, "
+                           f"digits, '_' or '-', at most 40)")
+    if name == CUSTOM or name in builtin:
+        raise RequestError(f"name: {name!r} is a built-in preset; choose another name")
+    return name
+
+
+def load_user_presets(path: Path, builtin: Mapping[str, Preset], limits: Limits | None = None
+                      ) -> tuple[dict[str, Preset], list[str]]:
+    """The user presets in ``path`` and what is wrong with it. A missing file is no presets
+    and no error; an unreadable or corrupt file, no presets and its reason; a bad entry (a
+    built-in's name, bad values) is left out with its reason. Never raises for the file's
+    content."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return {}, []
+    except OSError as exc:
+        return {}, [f"{path}: cannot read: {exc}"]
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        return {}, [f"{path}: not valid YAML, ignored: {exc}"]
+    if doc is None:
+        return {}, []
+    if not isinstance(doc, Mapping) or not isinstance(doc.get("presets"), Mapping):
+        return {}, [f"{path}: not a user presets file (no 'presets' mapping), ignored"]
+    out: dict[str, Preset] = {}
+    errors: list[str] = []
+    for name, entry in doc["presets"].items():
+        try:
+            check_user_preset_name(name, builtin)
+            if not isinstance(entry, Mapping) or "values" not in entry:
+                raise RequestError("no values")
+            opm = OPM.from_sequence(entry["values"], limits)
+        except (RequestError, OPMError, TypeError) as exc:
+            errors.append(f"{path}: user preset {name!r} left out: {exc}")
+            continue
+        out[name] = Preset(name, opm, str(entry.get("source", "")).strip())
+    return out, errors
+
+
+def save_user_preset(path: Path, name: str, opm: OPM, source: str,
+                     builtin: Mapping[str, Preset], extra: Mapping | None = None) -> None:
+    """Add (or replace) the user preset ``name`` in ``path``, atomically; the file's other
+    valid presets are kept. RequestError if the name is not allowed."""
+    check_user_preset_name(name, builtin)
+    opm.validate()
+    current, _ = load_user_presets(path, builtin)
+    try:    # the valid presets' entries as they are (with whatever else they note)
+        raw = yaml.safe_load(Path(path).read_text(encoding="utf-8"))["presets"]
+        presets = {n: dict(raw[n]) for n in current}
+    except (OSError, yaml.YAMLError, TypeError, KeyError):
+        presets = {}
+    entry = {"values": [round(float(v), 4) for v in opm.as_tuple()], "source": source,
+             "saved_at": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    if extra:
+        entry.update(extra)
+    presets[name] = entry
+    _write_atomically(Path(path), "# The passenger's own presets (pref learn --name NAME). "
+                      "Values in FIELDS order:\n# a_x_max, a_x_min, a_y_max, j_x_max, "
+                      "j_y_max (m/s^2, m/s^3).\n",
+                      {"version": USER_PRESETS_VERSION, "presets": presets})

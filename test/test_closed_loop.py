@@ -177,6 +177,15 @@ def _check_recording(res) -> None:
     assert decoded == s["messages"], (decoded, s["messages"])
     diffs = recording.compare(res, recording.drive_metrics(path))
     assert diffs == [], diffs
+    # "drive like me" reads the car's IMU and speed from it (issue 15);
+    # a 177 m drive has too few manoeuvres to learn from, and says so
+    from opm_control.learn import LearnError, learn, read_recording
+    rec = read_recording(path)
+    # (the IMU's samples before the first speed message or after the last are cut)
+    assert 0.98 * n[topics.VEHICLE_IMU] <= rec.t.size <= n[topics.VEHICLE_IMU], (rec.t.size, n)
+    assert rec.yaw_rate is not None and float(rec.v.max()) > 3.0
+    with pytest.raises(LearnError, match="too few manoeuvres"):
+        learn(rec)
 
 
 def test_real_road_drive(tmp_path):

@@ -140,6 +140,7 @@ ROSDEP_KEYS = {
     "std_srvs": "std_srvs", "trajectory_msgs": "trajectory_msgs", "yaml": "python3-yaml",
     "launch": "launch", "launch_ros": "launch_ros", "matplotlib": "python3-matplotlib",
     "mcap": "python3-mcap", "mcap_ros2": "python3-mcap-ros2-support",
+    "rosbags": "python3-rosbags",
 }
 
 

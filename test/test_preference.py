@@ -74,3 +74,51 @@ def test_state_file_errors(tmp_path, text, reason):
         path.write_text(text)
     with pytest.raises(StateFileError, match=reason):
         load_state(path, PRESETS)
+
+
+# -- user presets (issue 15 item 3) ------------------------------------------------------------
+def test_user_presets_missing_corrupt_and_bad_entries(tmp_path):
+    from opm_control.preference import load_user_presets
+    builtin = load_presets()
+    path = tmp_path / "user_presets.yaml"
+    assert load_user_presets(path, builtin) == ({}, [])
+    path.write_text("{{{ not yaml")
+    presets, errors = load_user_presets(path, builtin)
+    assert presets == {} and "not valid YAML, ignored" in errors[0]
+    path.write_text("- a list\n")
+    assert "no 'presets' mapping" in load_user_presets(path, builtin)[1][0]
+    path.write_text("presets:\n"
+                    "  mine: {values: [1.0, -1.1, 1.2, 0.7, 0.6], source: a drive}\n"
+                    "  aggressive: {values: [1.0, -1.1, 1.2, 0.7, 0.6]}\n"
+                    "  custom: {values: [1.0, -1.1, 1.2, 0.7, 0.6]}\n"
+                    "  '9lives': {values: [1.0, -1.1, 1.2, 0.7, 0.6]}\n"
+                    "  short: {values: [1.0, -1.1]}\n"
+                    "  nan: {values: [.nan, -1.1, 1.2, 0.7, 0.6]}\n"
+                    "  novalues: {source: x}\n")
+    presets, errors = load_user_presets(path, builtin)
+    assert list(presets) == ["mine"]
+    assert presets["mine"].opm == OPM(1.0, -1.1, 1.2, 0.7, 0.6)
+    assert presets["mine"].source == "a drive"
+    text = "\n".join(errors)
+    for name, reason in (("aggressive", "is a built-in preset"), ("custom", "built-in"),
+                         ("9lives", "not a preset name"), ("short", "an OPM has 5 values"),
+                         ("nan", "finite"), ("novalues", "no values")):
+        assert f"user preset {name!r} left out" in text and reason in text, (name, text)
+
+
+def test_save_user_preset_keeps_the_others_and_refuses_a_builtin_name(tmp_path):
+    from opm_control.preference import load_user_presets, save_user_preset
+    builtin = load_presets()
+    path = tmp_path / "sub" / "user_presets.yaml"
+    save_user_preset(path, "mine", OPM(1.0, -1.1, 1.2, 0.7, 0.6), "drive 1", builtin,
+                     {"closest_style": "public_transport"})
+    save_user_preset(path, "theirs", OPM(2.0, -2.1, 2.2, 1.7, 1.6), "drive 2", builtin)
+    save_user_preset(path, "mine", OPM(1.5, -1.1, 1.2, 0.7, 0.6), "drive 3", builtin)
+    presets, errors = load_user_presets(path, builtin)
+    assert errors == [] and set(presets) == {"mine", "theirs"}
+    assert presets["mine"].opm.a_x_max == 1.5 and presets["theirs"].source == "drive 2"
+    with pytest.raises(RequestError, match="built-in preset"):
+        save_user_preset(path, "cautious", OPM(1.0, -1.1, 1.2, 0.7, 0.6), "x", builtin)
+    with pytest.raises(RequestError, match="not a preset name"):
+        save_user_preset(path, "my style", OPM(1.0, -1.1, 1.2, 0.7, 0.6), "x", builtin)
+    assert [p.name for p in tmp_path.joinpath("sub").iterdir()] == ["user_presets.yaml"]

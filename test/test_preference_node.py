@@ -2,6 +2,7 @@
 that leave the active OPM alone, the latched topic, and persistence across a restart."""
 import math
 import threading
+from pathlib import Path
 
 import pytest
 from rcl_interfaces.msg import Parameter as ParameterMsg
@@ -145,3 +146,59 @@ def test_active_preset_name_topic(procs, client, tmp_path):
                                     lambda m: names.append(m.data), LATCHED)
     client.wait_for(lambda: names, what="preset name")
     assert names[-1] == "public_transport"
+
+
+def _pref_cli(*args, timeout=60):
+    import subprocess
+    import sys
+    return subprocess.run([sys.executable, "-m", "opm_control.pref", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_user_presets_learn_apply_and_a_corrupt_file(procs, client, tmp_path):
+    """The passenger's own presets (issue 15 item 3): loaded and validated at start (a bad
+    entry left out with its reason), chosen like a built-in one; `pref learn DRIVE --name
+    NAME --apply` learns from a drive, saves the preset into the node's file and makes it
+    active in one atomic call; a file that becomes corrupt is reported and ignored, the
+    node keeps running and refuses its presets by name."""
+    import sys
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_learn import synthetic
+
+    from opm_control.learn import write_csv
+    from opm_control.opm import OPM
+    user = tmp_path / "user_presets.yaml"
+    user.write_text("version: 1\npresets:\n"
+                    "  my_style: {values: [1.1, -1.2, 1.3, 0.7, 0.6], source: test}\n"
+                    "  cautious: {values: [1.0, -1.0, 1.0, 0.5, 0.5]}\n"
+                    "  broken: {values: [1.0, 1.0, 1.0, 0.5, 0.5]}\n")
+    node = start(procs, tmp_path / "pref.yaml", user_presets_file=str(user))
+    watcher = Watcher(client)
+    client.wait_for(lambda: watcher.last() is not None, what="the latched default OPM")
+    res = set_atomic(client, preset="my_style")
+    assert res.successful, res.reason
+    client.wait_for(lambda: watcher.last() == OPM(1.1, -1.2, 1.3, 0.7, 0.6), what="my_style")
+    out = node.output()
+    assert "user preset 'cautious' left out: name: 'cautious' is a built-in preset" in out
+    assert "user preset 'broken' left out: a_x_min: must be negative" in out
+    assert not set_atomic(client, preset="broken").successful
+
+    drive = tmp_path / "drive.csv"
+    write_csv(drive, synthetic(noise=0.05))
+    done = _pref_cli("learn", str(drive), "--name", "learnt", "--apply")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "accepted, active: learnt" in done.stdout, done.stdout
+    assert "closest of the paper's styles" in done.stdout
+    vals = get_values(client)
+    assert vals["preset"] == "learnt"
+    assert vals["a_x_max"] == pytest.approx(1.2, rel=0.05)
+    listed = _pref_cli("list", "--presets-file", str(user))
+    assert "learnt" in listed.stdout and "my_style" in listed.stdout, listed.stdout
+    assert "(user," in listed.stdout
+
+    user.write_text("{{{ corrupt")
+    res = set_atomic(client, preset="my_style")
+    assert not res.successful and "unknown preset 'my_style'" in res.reason
+    assert get_values(client)["preset"] == "learnt"
+    client.wait_for(lambda: "not valid YAML, ignored" in node.output(), what="the warning")
+    assert node.alive()

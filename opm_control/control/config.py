@@ -9,7 +9,7 @@ from typing import Any, Mapping
 import yaml
 
 from ..config_fields import number, numbers, section
-from ..paths import config_path
+from ..paths import checkout_config_path
 from .estimator import EstimatorConfig
 from .lag import LagEstimatorConfig
 from .lateral import LateralConfig
@@ -62,10 +62,7 @@ class ControllerConfig:
         from a source checkout (so code and gains match while an older install sits on the
         ament prefix), else the installed share/ one."""
         if path is None:
-            top = Path(__file__).resolve().parents[2]
-            path = top / "config" / CONTROLLER_CONFIG_FILE
-            if not ((top / "package.xml").is_file() and path.is_file()):
-                path = config_path(CONTROLLER_CONFIG_FILE)
+            path = checkout_config_path(CONTROLLER_CONFIG_FILE)
         with open(path, encoding="utf-8") as f:
             doc = yaml.safe_load(f)
         if not isinstance(doc, Mapping):

@@ -58,7 +58,7 @@ from .. import topics
 from ..can import COMMAND_KINDS, FEEDBACK_KINDS, Codec
 from ..can.bus import BusConfig, BusLink
 from ..can.records import Kind
-from ..paths import config_path
+from ..paths import checkout_config_path
 from ..ros.convert import (accel_msg, ground_truth_msg, jerk_msg, pose_msg, time_from_msg,
                            time_msg)
 from ..ros.lockstep import LockstepOwner
@@ -182,10 +182,7 @@ def controller_period() -> float:
     file ControllerConfig.load(None) reads, without importing the controller core: its
     estimator imports filterpy and scipy.stats, measured 60 % of this node's import time (on
     the host 1.4 s; in the emulated vcan0 VM, where scipy.stats alone took 30-100 s)."""
-    top = Path(__file__).resolve().parents[2]
-    path = top / "config" / "controller.yaml"
-    if not ((top / "package.xml").is_file() and path.is_file()):
-        path = config_path("controller.yaml")
+    path = checkout_config_path("controller.yaml")
     doc = yaml.safe_load(path.read_text(encoding="utf-8"))
     return 1.0 / float(doc["controller"]["rate_hz"])
 

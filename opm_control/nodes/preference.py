@@ -20,8 +20,8 @@ from .. import topics
 from ..opm import CUSTOM, DESCRIPTIONS, FIELDS, PRESETS_FILE, UNITS, load_limits, load_presets
 from ..paths import config_path
 from ..preference import (PRESET_KEY, Preference, RequestError, StateFileError,
-                          default_state_file, expand_request, load_state,
-                          resolve_request, save_state)
+                          default_state_file, default_user_presets_file, expand_request,
+                          load_state, load_user_presets, resolve_request, save_state)
 from ..ros.convert import opm_to_msg
 from ..ros.mcap_tap import MCAP_FILE_DESCRIPTION, open_tap
 from ..ros.params import declare as declare_from_config
@@ -40,16 +40,24 @@ class PreferenceNode(Node):
             "presets_file": "presets YAML; empty: config/opm_presets.yaml",
             "state_file": "where the last accepted preference is kept; empty: "
                           "$ROS_HOME/opm_control/preference.yaml",
+            "user_presets_file": "the passenger's own presets (pref learn); empty: "
+                                 "user_presets.yaml beside state_file",
             "restore_last": "restore the last accepted preference at start-up",
             "diagnostics_period": "seconds between /diagnostics messages",
             "mcap_file": MCAP_FILE_DESCRIPTION,
         }, section=topics.PREFERENCE_NODE, skip={PRESET_KEY},
             ranges=COMMON_RANGES)
         path = Path(cfg["presets_file"]) if cfg["presets_file"] else config_path(PRESETS_FILE)
-        self._presets = load_presets(path)
+        self._builtin = load_presets(path)
         self._limits = load_limits(path)
         self._state_file = (Path(cfg["state_file"]) if cfg["state_file"]
                             else default_state_file())
+        self._user_file = (Path(cfg["user_presets_file"]) if cfg["user_presets_file"]
+                           else default_user_presets_file(self._state_file))
+        self._user_stamp: tuple | None = None
+        self._user_errors: list[str] = []
+        self._presets = dict(self._builtin)
+        self._reload_user_presets()
         restore = cfg["restore_last"]
         period = cfg["diagnostics_period"]
 
@@ -102,10 +110,32 @@ class PreferenceNode(Node):
         self.get_logger().info(f"active preference: {self._active.describe()}")
 
     # -- parameter callbacks: expand -> judge (atomic accept or refuse) -> apply ---------------
+    def _reload_user_presets(self) -> None:
+        """Read the user presets file again if it changed (pref learn --name writes it while
+        this node runs); a corrupt file or entry is reported and left out, never fatal."""
+        try:
+            st = self._user_file.stat()
+            stamp = (st.st_mtime_ns, st.st_size)
+        except OSError:
+            stamp = None
+        if stamp == self._user_stamp:
+            return
+        self._user_stamp = stamp
+        user, errors = load_user_presets(self._user_file, self._builtin, self._limits)
+        self._presets = {**self._builtin, **user}
+        for e in errors:
+            if e not in self._user_errors:
+                self.get_logger().warning(e)
+        self._user_errors = errors
+        if user:
+            self.get_logger().info(f"user presets from {self._user_file}: "
+                                   f"{', '.join(sorted(user))}")
+
     def _expand(self, params: list[Parameter]) -> list[Parameter]:
         own = {p.name: p.value for p in params if p.name in OWN}
         if not own:
             return params
+        self._reload_user_presets()
         full = expand_request(own, self._presets)
         others = [p for p in params if p.name not in OWN]
         out = []
@@ -170,6 +200,10 @@ class PreferenceNode(Node):
                KeyValue(key="refused", value=str(self._refused)),
                KeyValue(key="last_refusal", value=self._last_refusal),
                KeyValue(key="state_file", value=str(self._state_file)),
+               KeyValue(key="user_presets_file", value=str(self._user_file)),
+               KeyValue(key="user_presets", value=", ".join(
+                   sorted(set(self._presets) - set(self._builtin)))),
+               KeyValue(key="user_presets_errors", value="; ".join(self._user_errors)),
                KeyValue(key="persist_error", value=self._persist_error)]
         status.values = kv
         msg = DiagnosticArray(status=[status])

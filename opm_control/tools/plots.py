@@ -25,10 +25,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ..opm import OPM, load_presets
-
-#: The paper's driving styles on its G-G diagram, in config/opm_presets.yaml.
-PAPER_STYLES = ("public_transport", "normal", "aggressive", "extremely_aggressive")
+from ..opm import OPM, PAPER_STYLES, load_presets
 #: Figure sizes (inches) at DPI: gg 720 x 640 px, drive 900 x 900 px.
 DPI = 100
 GG_SIZE = (7.2, 6.4)
@@ -54,6 +51,17 @@ def _box(opm: OPM) -> tuple[list[float], list[float]]:
             [opm.a_x_min, opm.a_x_min, opm.a_x_max, opm.a_x_max, opm.a_x_min])
 
 
+def _gg_frame(ax, title: str) -> None:
+    """A G-G diagram's axes: labels, title, the zero lines, equal scales."""
+    ax.set_xlabel("a_y (m/s²)")
+    ax.set_ylabel("a_x (m/s²)")
+    ax.set_title(title)
+    ax.axhline(0.0, color="0.85", lw=0.8, zorder=0)
+    ax.axvline(0.0, color="0.85", lw=0.8, zorder=0)
+    ax.grid(True, color="0.92")
+    ax.set_aspect("equal", adjustable="datalim")
+
+
 def gg_figure(series: Mapping, opms: Sequence[OPM], labels: Sequence[str] | None = None,
               title: str = "G-G diagram"):
     """The G-G diagram (a matplotlib Figure)."""
@@ -77,15 +85,46 @@ def gg_figure(series: Mapping, opms: Sequence[OPM], labels: Sequence[str] | None
                    label=f"{labels[k]} ({int(np.sum(sel))} samples)")
         bx, by = _box(opm)
         ax.plot(bx, by, color=colour, lw=1.8, ls="--", zorder=4)
-    ax.set_xlabel("a_y (m/s²)")
-    ax.set_ylabel("a_x (m/s²)")
-    ax.set_title(title)
-    ax.axhline(0.0, color="0.85", lw=0.8, zorder=0)
-    ax.axvline(0.0, color="0.85", lw=0.8, zorder=0)
-    ax.grid(True, color="0.92")
-    ax.set_aspect("equal", adjustable="datalim")
+    _gg_frame(ax, title)
     ax.legend(loc="lower left", fontsize=8, title="truth at 10 Hz; dashed: the OPM in force;"
               " grey: the paper's styles", title_fontsize=7)
+    return fig
+
+
+def learnt_gg_figure(result, title: str = "the learnt OPM", max_points: int = 6000):
+    """A learnt drive's G-G diagram (learn.LearnResult): the estimator's (a_y, a_x) along the
+    drive, the learnt box, its intervals (the inner and outer boxes, shaded between), the
+    closest paper style dashed and the others in grey."""
+    plt = _pyplot()
+    est = result.estimate
+    step = max(1, est.t.size // max_points)
+    fig, ax = plt.subplots(figsize=GG_SIZE, dpi=DPI, layout="constrained")
+    presets = load_presets()
+    for name in PAPER_STYLES:
+        if name in presets:
+            bx, by = _box(presets[name].opm)
+            closest = name == result.style
+            ax.plot(bx, by, color="0.3" if closest else "0.75", lw=1.4 if closest else 1.0,
+                    ls="--" if closest else "-", zorder=5 if closest else 1,
+                    label=f"closest style: {name.replace('_', ' ')}" if closest else None)
+            ax.annotate(name.replace("_", " "), (bx[2], by[2]), fontsize=7, color="0.5",
+                        xytext=(2, 2), textcoords="offset points")
+    ax.scatter(est.a_y[::step], est.a_x[::step], s=3, alpha=0.35, color=COLOURS[0], zorder=3,
+               label=f"the drive (estimated, {est.t[-1] - est.t[0]:.0f} s)")
+    lim = result.limits
+    inner = OPM(*(min(abs(v) for v in lim[f].interval) * (-1 if f == "a_x_min" else 1)
+                  for f in ("a_x_max", "a_x_min", "a_y_max", "j_x_max", "j_y_max")))
+    outer = OPM(*(max(abs(v) for v in lim[f].interval) * (-1 if f == "a_x_min" else 1)
+                  for f in ("a_x_max", "a_x_min", "a_y_max", "j_x_max", "j_y_max")))
+    ox, oy = _box(outer)
+    ix, iy = _box(inner)
+    ax.plot(ox, oy, color=COLOURS[1], lw=0.8, ls=":", zorder=4,
+            label=f"its {int(round(100 * result.confidence))} % intervals")
+    ax.plot(ix, iy, color=COLOURS[1], lw=0.8, ls=":", zorder=4)
+    bx, by = _box(result.opm)
+    ax.plot(bx, by, color=COLOURS[1], lw=2.0, zorder=4, label=f"learnt: {result.opm}")
+    _gg_frame(ax, title)
+    ax.legend(loc="lower left", fontsize=7)
     return fig
 
 
