@@ -196,9 +196,17 @@ def test_user_presets_learn_apply_and_a_corrupt_file(procs, client, tmp_path):
     assert "learnt" in listed.stdout and "my_style" in listed.stdout, listed.stdout
     assert "(user," in listed.stdout
 
+    # the configured default may name a user preset too
+    assert node.stop() == 0, node.output()
+    restarted = Watcher(client)
+    node = start(procs, tmp_path / "other_state.yaml", user_presets_file=str(user),
+                 preset="my_style", restore_last=False)
+    client.wait_for(lambda: restarted.last() == OPM(1.1, -1.2, 1.3, 0.7, 0.6),
+                    what="my_style at start-up")
+
     user.write_text("{{{ corrupt")
-    res = set_atomic(client, preset="my_style")
-    assert not res.successful and "unknown preset 'my_style'" in res.reason
-    assert get_values(client)["preset"] == "learnt"
+    res = set_atomic(client, preset="learnt")
+    assert not res.successful and "unknown preset 'learnt'" in res.reason
+    assert get_values(client)["preset"] == "my_style"      # what is active stays
     client.wait_for(lambda: "not valid YAML, ignored" in node.output(), what="the warning")
     assert node.alive()
