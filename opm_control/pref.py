@@ -10,7 +10,7 @@ or learn one from a recorded drive.
 Setting makes one set_parameters_atomically call: all values are taken or none, and a refusal
 prints the node's reason. `learn` reads a drive (an MCAP, a rosbag2 folder or a CSV
 t,a_x,a_y,v[,yaw_rate]), prints the learnt OPM with its intervals and the closest of the
-paper's styles, draws the drive's G-G diagram with the learnt box (--png), saves it as a user
+paper's styles, draws the drive's G-G diagram with the learnt box (a PNG), saves it as a user
 preset (--name, into the node's user presets file with --apply, else --presets-file or the
 default one) and, with --apply, makes it the active preference. Exit code: 0 accepted, 1
 refused (by the node, or a drive that cannot be learnt from), 2 no answer from the node, 64
@@ -49,7 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--name", help="save the learnt OPM as this user preset")
     learn.add_argument("--apply", action="store_true",
                        help="make the learnt OPM (saved under --name) the active preference")
-    learn.add_argument("--png", help="write the drive's G-G diagram with the learnt box here")
+    learn.add_argument("--png", help="where to draw the drive's G-G diagram with the learnt "
+                       "box (default: NAME_gg.png, or learnt_gg.png, in this folder)")
+    learn.add_argument("--no-png", action="store_true", help="draw no G-G diagram")
     learn.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--presets-file", help="the user presets file (default: the node's with "
                    "--apply, else $ROS_HOME/opm_control/user_presets.yaml)")
@@ -59,8 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     learning = args.choice == "learn"
-    if not learning and (args.name or args.apply or args.png or args.json):
-        print("--name, --apply, --png and --json go with 'learn'", file=sys.stderr)
+    if not learning and (args.name or args.apply or args.png or args.json or args.no_png):
+        print("--name, --apply, --png, --no-png and --json go with 'learn'", file=sys.stderr)
         return EXIT_USAGE
     if args.choice == "list":
         return _list(args)
@@ -123,12 +125,13 @@ def _learn(args) -> int:
         print(json.dumps(result.as_dict(), indent=1))
     else:
         print(_describe(result))
-    if args.png:
+    if not args.no_png:
         from .tools.plots import learnt_gg_figure
+        png = args.png or f"{args.name or 'learnt'}_gg.png"
         fig = learnt_gg_figure(result, title=f"{Path(args.values[0]).name}: "
                                f"{args.name or 'the learnt OPM'}")
-        fig.savefig(args.png)
-        print(f"G-G diagram: {args.png}", file=sys.stderr)
+        fig.savefig(png)
+        print(f"G-G diagram: {png}", file=sys.stderr)
     if not args.name:
         return 0
     source = (f"learnt from {result.source} ({result.percentile:g}th percentile of "

@@ -365,3 +365,28 @@ def test_jerk_noise_gain(rate, hz):
     _, j = smooth(t, np.random.default_rng(3).standard_normal(t.size), 1.0, hz)
     want = JERK_NOISE_GAIN * math.sqrt(1.0 / rate) * (2 * math.pi * hz) ** 1.5
     assert j[1000:-1000].std() == pytest.approx(want, rel=0.06)
+
+
+def test_pref_learn_without_a_node(tmp_path, capsys, monkeypatch):
+    """`pref learn` alone: prints the learnt OPM and its closest style, draws the PNG, saves the
+    user preset where told; a drive it cannot learn from is refused with the reason (exit 1),
+    bad usage exits 64."""
+    from opm_control import pref
+    monkeypatch.chdir(tmp_path)
+    drive = tmp_path / "drive.csv"
+    write_csv(drive, synthetic())
+    presets = tmp_path / "user_presets.yaml"
+    assert pref.main(["learn", str(drive), "--name", "mine", "--presets-file",
+                      str(presets)]) == 0
+    out = capsys.readouterr()
+    assert "a_y_max" in out.out and "closest of the paper's styles" in out.out
+    assert (tmp_path / "mine_gg.png").is_file()
+    assert "mine:" in presets.read_text() and "saved as user preset 'mine'" in out.err
+    short = tmp_path / "short.csv"
+    write_csv(short, synthetic(cycles=2))
+    assert pref.main(["learn", str(short), "--no-png"]) == 1
+    assert "too few manoeuvres" in capsys.readouterr().err
+    assert pref.main(["learn", str(drive), "--name", "cautious", "--no-png"]) == 64
+    assert "built-in preset" in capsys.readouterr().err
+    assert pref.main(["learn", str(drive), "--apply", "--no-png"]) == 64
+    assert pref.main(["cautious", "--no-png"]) == 64

@@ -185,8 +185,12 @@ def test_user_presets_learn_apply_and_a_corrupt_file(procs, client, tmp_path):
 
     drive = tmp_path / "drive.csv"
     write_csv(drive, synthetic(noise=0.05))
-    done = _pref_cli("learn", str(drive), "--name", "learnt", "--apply")
+    png = tmp_path / "gg.png"
+    done = _pref_cli("learn", str(drive), "--name", "learnt", "--apply", "--png", str(png))
     assert done.returncode == 0, done.stdout + done.stderr
+    from PIL import Image
+    with Image.open(png) as im:
+        assert im.size == (720, 640), im.size
     assert "accepted, active: learnt" in done.stdout, done.stdout
     assert "closest of the paper's styles" in done.stdout
     vals = get_values(client)
