@@ -147,6 +147,13 @@ class Recording:
 def read_csv(path: str | Path) -> Recording:
     """A CSV with a header naming at least t, a_x, a_y, v (any order; yaw_rate optional)."""
     path = Path(path)
+    try:
+        return _read_csv(path)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise LearnError("format", f"{path}: cannot read: {exc}") from exc
+
+
+def _read_csv(path: Path) -> Recording:
     with open(path, newline="", encoding="utf-8") as f:
         reader = csv.reader(f)
         try:
@@ -224,7 +231,7 @@ def read_mcap(path: str | Path, imu_topic: str | None = None,
                             m.angular_velocity.z))
             else:
                 speed.append((stamp, m.twist.linear.x))
-    except (OSError, ValueError, KeyError, RuntimeError) as exc:
+    except Exception as exc:  # mcap raises its own error classes (bad magic, CRC, records)
         raise LearnError("format", f"{path}: not a readable MCAP: {exc}") from exc
     return _from_messages(imu, speed, f"{path} ({imu_topic}, {speed_topic})")
 

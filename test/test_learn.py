@@ -285,6 +285,14 @@ def test_rosbag2_folder(tmp_path, storage, cfg):
         assert getattr(got, f) == pytest.approx(getattr(want, f), rel=1e-6)
 
 
+def test_an_unreadable_mcap_is_refused(tmp_path):
+    bad = tmp_path / "drive.mcap"
+    bad.write_bytes(b"not an mcap file")
+    with pytest.raises(LearnError, match="not a readable MCAP") as e:
+        read_recording(bad)
+    assert e.value.rule == "format"
+
+
 def test_an_unreadable_rosbag2_folder_is_refused(tmp_path):
     (tmp_path / "metadata.yaml").write_text("not: a bag\n")
     with pytest.raises(LearnError, match="not a readable rosbag2 folder") as e:
