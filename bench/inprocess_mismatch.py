@@ -43,15 +43,12 @@ def one(job: tuple[str, str, str, bool, str, bool]) -> dict:
     from opm_control.control.sim import SimOptions, simulate
     from opm_control.opm import preset
     from opm_control.planning.route import Route
-    from opm_control.planning.vehicle_limits import planner_parameters, steering_limits
-    from opm_control.planning.velocity import PlannerConfig, VelocityPlanner
+    from opm_control.planning.velocity import VelocityPlanner, node_planner_config
     from opm_control.vehicle.mismatch import Mismatch
     name, csv, preset_name, closed, mismatch, switch, value = job
     opm = preset(preset_name)
     route = Route.from_csv(csv, closed=closed)
-    node = planner_parameters()
-    planner = VelocityPlanner(PlannerConfig(v_max=V_MAX, jerk_margin=float(node["jerk_margin"]),
-                                            steering=steering_limits(planner=node)))
+    planner = VelocityPlanner(node_planner_config(v_max=V_MAX))
     prof = planner.plan(route, opm)
     cfg = ControllerConfig.load().with_(**{switch: value})
     t0 = time.perf_counter()

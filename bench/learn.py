@@ -66,11 +66,8 @@ def _opm(name: str):
 
 
 def _planner():
-    from opm_control.planning.vehicle_limits import planner_parameters, steering_limits
-    from opm_control.planning.velocity import PlannerConfig, VelocityPlanner
-    node = planner_parameters()
-    return VelocityPlanner(PlannerConfig(v_max=V_MAX, jerk_margin=float(node["jerk_margin"]),
-                                         steering=steering_limits(planner=node)))
+    from opm_control.planning.velocity import VelocityPlanner, node_planner_config
+    return VelocityPlanner(node_planner_config(v_max=V_MAX))
 
 
 def drive(job: tuple) -> dict:

@@ -50,7 +50,3 @@ learn:
   event_merge_s: 0.5               # two above-threshold stretches closer than this: one
   jerk_window_s: 1.5               # a manoeuvre's entry starts this long before it crosses
                                    # the threshold, its exit ends this long after
-  # A manoeuvre's peak: the largest level its estimate holds for this long (the centred
-  # running mean's peak; 0: the estimate's own peak, which its noise biases upwards)
-  peak_hold_s: 0.0
-  jerk_hold_s: 0.0

@@ -53,7 +53,7 @@ class LearnError(ValueError):
         self.at_s = at_s
 
 
-_MAY_BE_ZERO = {"bootstrap_seed", "noise_replicates", "peak_hold_s", "jerk_hold_s"}
+_MAY_BE_ZERO = {"bootstrap_seed", "noise_replicates"}
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,6 @@ class LearnConfig:
     event_min_s: float
     event_merge_s: float
     jerk_window_s: float
-    peak_hold_s: float
-    jerk_hold_s: float
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> "LearnConfig":
@@ -212,6 +210,20 @@ def _from_messages(imu: list[tuple[float, float, float, float]],
     return Recording(imu_a[:, 0], imu_a[:, 1], imu_a[:, 2], v, imu_a[:, 3], source=source)
 
 
+def _collect(messages, imu_topic: str, speed_topic: str, source: str) -> Recording:
+    """A Recording from (topic, message) pairs of sensor_msgs/Imu and geometry_msgs/
+    TwistStamped, decoded by any reader (the converters read attributes only)."""
+    from .ros.convert import imu_from_msg, twist_from_msg
+    imu: list = []
+    speed: list = []
+    for topic, m in messages:
+        if topic == imu_topic:
+            imu.append(imu_from_msg(m))
+        elif topic == speed_topic:
+            speed.append(twist_from_msg(m))
+    return _from_messages(imu, speed, f"{source} ({imu_topic}, {speed_topic})")
+
+
 def read_mcap(path: str | Path, imu_topic: str | None = None,
               speed_topic: str | None = None) -> Recording:
     """A drive's MCAP (the stack's drive.mcap, or any ROS 2 MCAP with sensor_msgs/Imu and
@@ -221,19 +233,11 @@ def read_mcap(path: str | Path, imu_topic: str | None = None,
     from .tools.recording import decoded
     imu_topic = imu_topic or topics.VEHICLE_IMU
     speed_topic = speed_topic or topics.VEHICLE_TWIST
-    imu: list = []
-    speed: list = []
     try:
-        for topic, _, m in decoded(Path(path), (imu_topic, speed_topic)):
-            stamp = m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
-            if topic == imu_topic:
-                imu.append((stamp, m.linear_acceleration.x, m.linear_acceleration.y,
-                            m.angular_velocity.z))
-            else:
-                speed.append((stamp, m.twist.linear.x))
+        pairs = [(topic, m) for topic, _, m in decoded(Path(path), (imu_topic, speed_topic))]
     except Exception as exc:  # mcap raises its own error classes (bad magic, CRC, records)
         raise LearnError("format", f"{path}: not a readable MCAP: {exc}") from exc
-    return _from_messages(imu, speed, f"{path} ({imu_topic}, {speed_topic})")
+    return _collect(pairs, imu_topic, speed_topic, str(path))
 
 
 def read_rosbag2(folder: str | Path, imu_topic: str | None = None,
@@ -246,24 +250,14 @@ def read_rosbag2(folder: str | Path, imu_topic: str | None = None,
         raise LearnError("format", f"reading a rosbag2 folder needs rosbags: {exc}") from exc
     imu_topic = imu_topic or topics.VEHICLE_IMU
     speed_topic = speed_topic or topics.VEHICLE_TWIST
-    imu: list = []
-    speed: list = []
     try:
         with AnyReader([Path(folder)]) as reader:
             conns = [c for c in reader.connections if c.topic in (imu_topic, speed_topic)]
-            for conn, _, raw in reader.messages(connections=conns):
-                m = reader.deserialize(raw, conn.msgtype)
-                stamp = m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec
-                if conn.topic == imu_topic:
-                    imu.append((stamp, m.linear_acceleration.x, m.linear_acceleration.y,
-                                m.angular_velocity.z))
-                else:
-                    speed.append((stamp, m.twist.linear.x))
-    except LearnError:
-        raise
+            pairs = [(conn.topic, reader.deserialize(raw, conn.msgtype))
+                     for conn, _, raw in reader.messages(connections=conns)]
     except Exception as exc:  # rosbags raises its own error classes per storage
         raise LearnError("format", f"{folder}: not a readable rosbag2 folder: {exc}") from exc
-    return _from_messages(imu, speed, f"{folder} ({imu_topic}, {speed_topic})")
+    return _collect(pairs, imu_topic, speed_topic, str(folder))
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -324,10 +318,10 @@ def check(rec: Recording, cfg: LearnConfig) -> None:
         i = int(np.flatnonzero(dt <= 0)[0])
         raise LearnError("format", f"t: not increasing at t = {rec.t[i]:.3f} s", float(rec.t[i]))
     rate = 1.0 / float(np.median(dt))
-    if rate < cfg.min_rate_hz * 0.98:
+    if rate < cfg.min_rate_hz * 0.98:     # (2 % for the clock's jitter)
         raise LearnError("rate", f"the samples come at {rate:.1f} Hz, at least "
                          f"{cfg.min_rate_hz:g} Hz are needed")
-    gap = max(cfg.max_gap_s, 3.0 / rate)
+    gap = cfg.max_gap_s
     if (dt > gap).any():
         i = int(np.argmax(dt))
         raise LearnError("gap", f"a gap of {dt[i]:.2f} s in the recording at t = "
@@ -364,17 +358,25 @@ def check(rec: Recording, cfg: LearnConfig) -> None:
                                  f"is tilted)", float(rec.t[i]))
 
 
+#: the units check: the speed's rate and a_x are compared as means over this window (a wheel
+#: speed is noisy too), on at least this many samples
+UNITS_WINDOW_S = 0.5
+UNITS_MIN_SAMPLES = 20
+#: the ratios that name the likely mistake: a_x in g (9.81), the speed in km/h (3.6)
+G_RATIO = (7.0, 13.0)
+KMH_RATIO = (2.8, 4.5)
+
+
 def _units_ratio(t: np.ndarray, v: np.ndarray, a_x: np.ndarray, cfg: LearnConfig) -> float | None:
     """The least-squares ratio of the speed's rate of change to a_x over the samples where
     either is above the event threshold (None if there are too few)."""
-    # the speed's rate over ~0.5 s (a wheel-speed signal is noisy too)
-    k = max(1, int(round(0.5 / float(np.median(np.diff(t))))))
+    k = max(1, int(round(UNITS_WINDOW_S / float(np.median(np.diff(t))))))
     kernel = np.ones(k) / k
     dvdt = np.convolve(np.gradient(v, t), kernel, mode="same")
     ax = np.convolve(a_x, kernel, mode="same")
     # either side above the threshold: a_x in g is small, a speed in km/h changes fast
     use = ((np.abs(ax) > cfg.event_threshold_mps2) | (np.abs(dvdt) > cfg.event_threshold_mps2))
-    if use.sum() < 20 or not np.dot(ax[use], ax[use]) > 0.0:
+    if use.sum() < UNITS_MIN_SAMPLES or not np.dot(ax[use], ax[use]) > 0.0:
         return None
     return float(np.dot(dvdt[use], ax[use]) / np.dot(ax[use], ax[use]))
 
@@ -497,7 +499,8 @@ def estimate(rec: Recording, cfg: LearnConfig) -> Estimate:
     say, sjy = smooth(rec.t, ay, ny, bw_y)
     ratio = _units_ratio(rec.t, rec.v, sax, cfg)
     if ratio is not None and not cfg.units_ratio_range[0] <= ratio <= cfg.units_ratio_range[1]:
-        hint = ("a_x in g?" if 7.0 < ratio < 13.0 else "the speed in km/h?" if 2.8 < ratio < 4.5
+        hint = ("a_x in g?" if G_RATIO[0] < ratio < G_RATIO[1] else "the speed in km/h?"
+                if KMH_RATIO[0] < ratio < KMH_RATIO[1]
                 else "the speed in m/s and a_x in m/s^2?")
         raise LearnError("units", f"the speed changes {ratio:.2f} times as fast as a_x says "
                          f"(about 1 in SI units): {hint}")
@@ -527,9 +530,9 @@ class Event:
     hi: int
 
 
-def manoeuvres(t: np.ndarray, signal: np.ndarray, cfg: LearnConfig) -> list[tuple[int, int, int]]:
-    """(start, peak, end) indices of the stretches where ``signal`` is above the threshold for
-    at least event_min_s (stretches closer than event_merge_s merged)."""
+def manoeuvres(t: np.ndarray, signal: np.ndarray, cfg: LearnConfig) -> list[tuple[int, int]]:
+    """[start, end) indices of the stretches where ``signal`` is above the threshold for at
+    least event_min_s (stretches closer than event_merge_s merged)."""
     runs = _runs(signal > cfg.event_threshold_mps2)
     merged: list[list[int]] = []
     for i, j in runs:
@@ -537,23 +540,7 @@ def manoeuvres(t: np.ndarray, signal: np.ndarray, cfg: LearnConfig) -> list[tupl
             merged[-1][1] = j
         else:
             merged.append([i, j])
-    out = []
-    for i, j in merged:
-        if t[j - 1] - t[i] >= cfg.event_min_s:
-            out.append((i, i + int(np.argmax(signal[i:j])), j))
-    return out
-
-
-def held(t: np.ndarray, x: np.ndarray, hold_s: float) -> np.ndarray:
-    """The centred running mean of ``x`` (along its first axis) over ``hold_s`` s: the level a
-    signal holds for that long (hold 0: ``x`` itself)."""
-    k = int(round(hold_s / float(np.median(np.diff(t)))))
-    if k < 2:
-        return x
-    kernel = np.ones(k) / k
-    if x.ndim == 1:
-        return np.convolve(x, kernel, mode="same")
-    return np.stack([np.convolve(c, kernel, mode="same") for c in x.T], axis=1)
+    return [(i, j) for i, j in merged if t[j - 1] - t[i] >= cfg.event_min_s]
 
 
 def event_values(events: Sequence[Event], signals: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -562,9 +549,8 @@ def event_values(events: Sequence[Event], signals: Mapping[str, np.ndarray]) -> 
     return np.array([np.max(e.sign * signals[e.signal][e.lo:e.hi], axis=0) for e in events])
 
 
-def _signals(est_t, a_x, a_y, j_x, j_y, cfg: LearnConfig) -> dict[str, np.ndarray]:
-    return {"a_x": held(est_t, a_x, cfg.peak_hold_s), "a_y": held(est_t, a_y, cfg.peak_hold_s),
-            "j_x": held(est_t, j_x, cfg.jerk_hold_s), "j_y": held(est_t, j_y, cfg.jerk_hold_s)}
+def _signals(a_x, a_y, j_x, j_y) -> dict[str, np.ndarray]:
+    return {"a_x": a_x, "a_y": a_y, "j_x": j_x, "j_y": j_y}
 
 
 def find_events(est: "Estimate", cfg: LearnConfig) -> dict[str, list[Event]]:
@@ -574,7 +560,7 @@ def find_events(est: "Estimate", cfg: LearnConfig) -> dict[str, list[Event]]:
     away from, the peak). A jerk peak shared by two manoeuvres (an S-bend's change of side)
     counts once."""
     t = est.t
-    sig = _signals(t, est.a_x, est.a_y, est.j_x, est.j_y, cfg)
+    sig = _signals(est.a_x, est.a_y, est.j_x, est.j_y)
     spans = {("a_x", 1.0): manoeuvres(t, est.a_x, cfg), ("a_x", -1.0): manoeuvres(t, -est.a_x, cfg),
              ("a_y", 1.0): manoeuvres(t, est.a_y, cfg), ("a_y", -1.0): manoeuvres(t, -est.a_y, cfg)}
     kinds = {("a_x", 1.0): "acceleration", ("a_x", -1.0): "braking", ("a_y", 1.0): "curve",
@@ -584,7 +570,7 @@ def find_events(est: "Estimate", cfg: LearnConfig) -> dict[str, list[Event]]:
     ev: dict[str, list[Event]] = {f: [] for f in FIELDS}
     for (name, sign), found in spans.items():
         jname = "j" + name[1:]
-        for i, _, j in found:
+        for i, j in found:
             k = i + int(np.argmax(sign * sig[name][i:j]))
             ev[field_of[(name, sign)]].append(Event(
                 kinds[(name, sign)], float(t[k]), float(sign * sig[name][k]), float(t[i]),
@@ -660,22 +646,22 @@ def percentile_interval(values: Sequence[float], q: float, confidence: float, sa
     return est - bias, (float(lo), float(hi)), bias
 
 
-def noise_replicates(rec_t: np.ndarray, est: "Estimate", events: Mapping[str, list[Event]],
-                     cfg: LearnConfig, seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def noise_replicates(est: "Estimate", events: Mapping[str, list[Event]], cfg: LearnConfig,
+                     seed: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """For percentile_interval: each event's value on a smooth stand-in of the drive (the IMU
     smoothed at replicate_proxy_hz, so that it holds none of the noise's own bumps), and
     read again (events x noise_replicates) from that stand-in with white noise of the IMU's
     estimated level added and smoothed at the estimate's own bandwidths."""
     n, reps = est.t.size, cfg.noise_replicates
     rng = np.random.default_rng(seed)
-    px, pjx = smooth(rec_t, est.z_x, est.noise_x, cfg.replicate_proxy_hz)
-    py, pjy = smooth(rec_t, est.z_y, est.noise_y, cfg.replicate_proxy_hz)
-    ax, jx = smooth(rec_t, px[:, None] + est.noise_x * rng.standard_normal((n, reps)),
+    px, pjx = smooth(est.t, est.z_x, est.noise_x, cfg.replicate_proxy_hz)
+    py, pjy = smooth(est.t, est.z_y, est.noise_y, cfg.replicate_proxy_hz)
+    ax, jx = smooth(est.t, px[:, None] + est.noise_x * rng.standard_normal((n, reps)),
                     est.noise_x, est.bandwidth_x_hz)
-    ay, jy = smooth(rec_t, py[:, None] + est.noise_y * rng.standard_normal((n, reps)),
+    ay, jy = smooth(est.t, py[:, None] + est.noise_y * rng.standard_normal((n, reps)),
                     est.noise_y, est.bandwidth_y_hz)
-    truth = _signals(rec_t, px, py, pjx, pjy, cfg)
-    reads = _signals(rec_t, ax, ay, jx, jy, cfg)
+    truth = _signals(px, py, pjx, pjy)
+    reads = _signals(ax, ay, jx, jy)
     return {f: (event_values(ev, truth), event_values(ev, reads)) for f, ev in events.items()}
 
 
@@ -742,7 +728,7 @@ def learn(rec: Recording, cfg: LearnConfig | None = None) -> LearnResult:
     for k in ("j_x_max", "j_y_max"):
         if len(ev[k]) < 2 * need["a_x_max" if k == "j_x_max" else "a_y_max"][1]:
             raise LearnError("too_few", f"{k}: only {len(ev[k])} entries and exits found")
-    reps = (noise_replicates(rec.t, est, ev, cfg, cfg.bootstrap_seed) if cfg.noise_replicates
+    reps = (noise_replicates(est, ev, cfg, cfg.bootstrap_seed) if cfg.noise_replicates
             else {})
     limits: dict[str, LearntLimit] = {}
     for i, name in enumerate(FIELDS):

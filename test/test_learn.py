@@ -310,17 +310,14 @@ def test_round_trip_on_a_short_drive(cfg):
     from opm_control.opm import preset
     from opm_control.planning.real_roads import real_road_set
     from opm_control.planning.route import Route, load_route_csv
-    from opm_control.planning.vehicle_limits import planner_parameters, steering_limits
-    from opm_control.planning.velocity import PlannerConfig, VelocityPlanner
+    from opm_control.planning.velocity import VelocityPlanner, node_planner_config
     road = next(r for r in real_road_set() if r.name == "helsinki_punavuori")
     x, y, lim = load_route_csv(road.path)
     s = np.concatenate(([0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))))
     n = int(np.searchsorted(s, 1100.0))
     route = Route.from_polyline(x[:n], y[:n], speed_limit=None if lim is None else lim[:n])
-    node = planner_parameters()
     opm = preset("cautious")
-    prof = VelocityPlanner(PlannerConfig(jerk_margin=float(node["jerk_margin"]),
-                                         steering=steering_limits(planner=node))).plan(route, opm)
+    prof = VelocityPlanner(node_planner_config()).plan(route, opm)
     res = simulate(prof, opm, SimOptions(record_sensors=True))
     assert res.stop_reason == "trajectory_end"
     imu = res.imu_100

@@ -1121,3 +1121,13 @@ class VelocityPlanner:
                                 f"when re-measured (tolerance {tol} %); not returning it",
                                 "solver")
         prof.info["violations_pct"] = viol
+
+
+def node_planner_config(**overrides) -> PlannerConfig:
+    """The PlannerConfig the planner node plans with, for plans made in-process (benches,
+    tests): config/params.yaml's jerk_margin and the car's steering limits, then
+    ``overrides`` (e.g. v_max)."""
+    from .vehicle_limits import planner_parameters, steering_limits
+    node = planner_parameters()
+    return PlannerConfig(**{"jerk_margin": float(node["jerk_margin"]),
+                            "steering": steering_limits(planner=node), **overrides})
