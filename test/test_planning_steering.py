@@ -50,6 +50,22 @@ def rate_excess_pct(p, steering: SteeringLimits) -> float:
     return float(100.0 * (np.max(np.abs(rate) / steering.max_rate(vv)) - 1.0))
 
 
+def continuous_rate_excess_pct(p, route: Route, steering: SteeringLimits) -> float:
+    """Worst |steering rate| over its limit (percent) on the continuous path: the plan's own
+    model between its samples (a_x linear in s, v^2 quadratic) every 5 cm, with the route's
+    curvature and its derivative there (Route.curvature_continuous). Between the samples a
+    clothoid's curvature changes faster than their differences show (here the spline through
+    1 m samples of the 3 m clothoid also overshoots its dkappa/ds by ~10 % at the ends)."""
+    s, v, a = (np.asarray(c, float) for c in (p.s, p.v, p.a_x))
+    sf = np.arange(s[0], s[-1], 0.05)
+    k = np.clip(np.searchsorted(s, sf, side="right") - 1, 0, len(s) - 2)
+    sig, h, da = sf - s[k], s[k + 1] - s[k], a[k + 1] - a[k]
+    vf = np.sqrt(np.maximum(v[k] ** 2 + 2 * a[k] * sig + da * sig ** 2 / h, 0.0))
+    kf, dkf = route.curvature_continuous(sf)
+    rate = steering.rate(vf, kf, dkf, a[k] + da * sig / h)
+    return float(100.0 * (np.max(np.abs(rate) / steering.max_rate(vf)) - 1.0))
+
+
 @pytest.fixture(scope="module")
 def corner():
     return corner_route()
@@ -63,11 +79,15 @@ def test_tight_corner_aggressive_holds_steering_rate(corner):
     assert rate_excess_pct(without, STEER) > 10.0
     assert check.check_profile(without.s, without.x, without.y, without.v, without.t, opm,
                                steering=STEER)["steering_rate"] > 10.0
-    # ... the plan with it does not (both independent measurements), and it binds
+    # ... the plan with it does not (both independent measurements), and on the continuous
+    # path it binds: not a blanket slow-down (measured on the 1 m samples the rate is 14 %
+    # under its limit, which the samples' differences do not see; the plan without the
+    # rows is 21 % over it there)
     assert rate_excess_pct(with_st, STEER) <= 1.0
     viol = with_st.violations()
     assert viol["steering_rate"] <= 0.5
-    assert viol["steering_rate"] > -5.0          # it binds: not a blanket slow-down
+    assert -5.0 < continuous_rate_excess_pct(with_st, corner, STEER) <= 1.0
+    assert continuous_rate_excess_pct(without, corner, STEER) > 10.0
     assert all(val <= 0.5 for key, val in viol.items() if key != "t_consistency")
     assert with_st.travel_time_s > without.travel_time_s
     # slower only around the corner
@@ -98,12 +118,7 @@ def test_synthetic_block_rarely_binds():
     assert 0.0 <= c.travel_time_s / b.travel_time_s - 1.0 < 0.01
 
 
-@pytest.mark.parametrize("rest_grade", [
-    pytest.param(False, marks=pytest.mark.xfail(
-        strict=True, reason="ungraded rest ends (the default): the corner's body-frame j_x is "
-                            "1.4 % over the bound at s = 64 m (the headroom is taken at the NLP "
-                            "nodes, measured here at every sample)")),
-    True])
+@pytest.mark.parametrize("rest_grade", [False, True])
 def test_body_frame_headroom_lowers_the_jerk_bounds_in_tight_turns_only(rest_grade):
     """The side-slip terms of the body-frame jerks (VelocityPlanner._body_frame_headroom):
     the planned path-frame j_x and j_y keep that much below the bounds in a R 6.1 m corner,

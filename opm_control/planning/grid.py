@@ -52,7 +52,8 @@ def place_nodes(kappa: np.ndarray, dkappa: np.ndarray, v_env: np.ndarray, limit:
                 h_max: float, accuracy: float, fine_until: int = 0, ay_span: float = 8.0,
                 rest_grading: float = 0.3, force: np.ndarray | None = None,
                 a_weight: float = 1.0, j_x: float | None = None, bulge_tol: float = 0.004,
-                v_rest: float = 3.0) -> np.ndarray:
+                v_rest: float = 3.0, kappa_peak: np.ndarray | None = None,
+                h_cap: np.ndarray | None = None) -> np.ndarray:
     """Indices (into the output samples) of the NLP nodes, first and last included.
 
     v_env is an upper bound of the speed (forward-backward pass). From it, upper bounds of
@@ -74,8 +75,10 @@ def place_nodes(kappa: np.ndarray, dkappa: np.ndarray, v_env: np.ndarray, limit:
     - never longer than h_max; one sample per node up to ``fine_until`` (a transition)
       and where ``force`` is set.
 
+    - at most ``h_cap`` m (per sample; e.g. ramp_cap: where a_x must change);
     ``a_weight`` scales a_abs in J (1: a strict bound; less: an estimate, with the planner's
-    check-and-refine catching what it misses).
+    check-and-refine catching what it misses). ``kappa_peak`` (default kappa): the largest
+    |kappa| of the path near each sample, for A and J; dkappa likewise the steepest.
     """
     n = len(kappa)
     if n < 2:
@@ -85,8 +88,9 @@ def place_nodes(kappa: np.ndarray, dkappa: np.ndarray, v_env: np.ndarray, limit:
                    | ({max_span} if max_span > 1 else set()), reverse=True)
     ve = np.maximum(v_env, 0.05)
     slack = 1.0 - 5.0 * accuracy
-    A = ve ** 2 * np.abs(kappa)
-    J = ve * (2.0 * a_weight * a_abs * np.abs(kappa) + ve ** 2 * np.abs(dkappa))
+    kp = np.abs(kappa if kappa_peak is None else kappa_peak)
+    A = ve ** 2 * kp
+    J = ve * (2.0 * a_weight * a_abs * kp + ve ** 2 * np.abs(dkappa))
     jzone = (J > slack * j_y).astype(float)
     azone = (A > slack * a_y).astype(float)
     tol_k = np.where(azone > 0, accuracy * a_y / ve ** 2, np.inf)
@@ -97,6 +101,8 @@ def place_nodes(kappa: np.ndarray, dkappa: np.ndarray, v_env: np.ndarray, limit:
         near = ve >= 0.97 * limit
         cap[near] = np.minimum(cap[near], np.maximum(
             1.0, np.sqrt(16.0 * bulge_tol * ve[near] ** 3 / j_x) / spacing))
+    if h_cap is not None:
+        cap = np.minimum(cap, np.maximum(1.0, h_cap / spacing))
     cap[: max(fine_until, 0) + 1] = 1.0
     cap = np.where(jzone > 0, 1.0, cap)
     if force is not None:
@@ -106,29 +112,66 @@ def place_nodes(kappa: np.ndarray, dkappa: np.ndarray, v_env: np.ndarray, limit:
     lim_change = np.zeros(n, bool)
     lim_change[1:] = limit[1:] != limit[:-1]
     cum = np.concatenate([[0], np.cumsum(lim_change)])
-    ok: dict[int, np.ndarray] = {}
-    for m in spans:
+    # best[p]: the longest admissible span from sample p (1 if none); the grid then steps
+    # greedily from 0. A span is admissible where every sample's cap allows it (no sample of
+    # cap < m inside: counted with a cumulative sum), the speed limit does not change inside,
+    # and, where the a_y zone reaches into it, the curvature is linear within tolerance.
+    best = np.ones(n, dtype=int)
+    finite_tol = np.isfinite(tol_k)
+    any_tol = bool(finite_tol.any())
+    for m in sorted(spans):
         if n <= m:
             continue
-        good = _window_min(cap, m) >= m
-        err = _interp_error(kappa, m)
-        good &= err <= _window_min(tol_k, m)
+        short = np.concatenate([[0], np.cumsum(cap < m)])
+        good = (short[m + 1:] - short[:n - m]) == 0
         if lim_change.any():
-            starts = np.arange(n - m)
-            good &= (cum[starts + m] - cum[starts + 1]) == 0
-        ok[m] = good
+            good &= (cum[m:n] - cum[1:n - m + 1]) == 0
+        if any_tol and m > 1:
+            ft = np.concatenate([[0], np.cumsum(finite_tol)])
+            idx = np.flatnonzero(good & ((ft[m + 1:] - ft[:n - m]) > 0))
+            if len(idx):
+                win = idx[:, None] + np.arange(m + 1)
+                f = kappa[win]
+                frac = np.arange(m + 1) / m
+                lin = f[:, :1] + (f[:, -1:] - f[:, :1]) * frac
+                err = np.max(np.abs(f - lin), axis=1)
+                good[idx] = err <= tol_k[win].min(axis=1)
+        best[: n - m][good] = m
+    steps = best.tolist()
     nodes = [0]
     p = 0
     while p < n - 1:
-        step = 1
-        for m in spans:
-            g = ok.get(m)
-            if g is not None and p + m <= n - 1 and g[p]:
-                step = m
-                break
-        p += step
+        p += steps[p]
         nodes.append(p)
     return np.array(nodes, dtype=int)
+
+
+def ramp_cap(s: np.ndarray, v_env: np.ndarray, a_lo: float, a_hi: float, j_x: float,
+             parts: int) -> np.ndarray:
+    """Longest NLP segment (m) at each sample so that a jerk-limited change of a_x can be
+    followed: a_x is linear on a segment, so where the optimum turns from accelerating to
+    braking (or to cruising, or out of a curve's bound) at the j_x limit, a segment spanning
+    that turn cuts it short (the plan is slower). The speed envelope v_env shows where:
+    its a_x = d(v_env^2)/ds / 2 kinks there. A full swing a_hi -> a_lo at the jerk limit takes
+    ell = v (a_hi - a_lo) / j_x m; wherever a_env changes by more than (a_hi - a_lo) / parts
+    within +-ell of a sample, segments there are at most ell / parts (inf elsewhere)."""
+    n = len(s)
+    cap = np.full(n, np.inf)
+    if parts <= 0 or n < 3:
+        return cap
+    span = a_hi - a_lo
+    a_env = 0.5 * np.diff(np.square(v_env)) / np.maximum(np.diff(s), 1e-9)
+    a_s = np.concatenate([a_env, a_env[-1:], a_env[-1:]])   # sample i: step i (+ a pad)
+    ell = np.maximum(v_env, 0.0) * span / j_x
+    lo = np.searchsorted(s, s - ell, side="left")
+    hi = np.minimum(np.searchsorted(s, s + ell, side="right"), n)
+    hi = np.maximum(hi, lo + 1)
+    idx = np.empty(2 * n, dtype=int)
+    idx[0::2], idx[1::2] = lo, hi
+    rng = (np.maximum.reduceat(a_s, idx)[0::2] - np.minimum.reduceat(a_s, idx)[0::2])
+    zone = rng > span / parts
+    cap[zone] = ell[zone] / parts
+    return cap
 
 
 def refine_to(nodes: np.ndarray, count: int) -> np.ndarray:

@@ -10,16 +10,19 @@ s, so v^2 is exactly quadratic in s (d(v^2)/ds = 2 a_x):
     speed, a_y   0 <= v_k <= v_max_k = min(limit, sqrt(a_y / |kappa_k|))  (bounds)
     mid-segment  v^2(h_k / 2) * w_k <= 1,  w_k = max(|kappa_mid| / a_y, 1 / limit^2)
     j_x          |a_{k+1} - a_k| / h_k * max v on the segment <= j_x    (j_x = v da_x/ds)
-    j_y          |v_{k+1}^2 kappa_{k+1} - v_k^2 kappa_k| / dt_k <= j_y,
-                 dt_k = 2 h_k / (v_k + v_{k+1})
+    j_y          |v_{k+1}^2 kj1_k - v_k^2 kj0_k| / dt_k <= j_y,
+                 dt_k = 2 h_k / (v_k + v_{k+1}), kj0, kj1 = kbar_k -+ h_k dk_k / 2
+                 (kbar the ends' mean curvature, dk the path's steepest dkappa/ds on a
+                 one-step segment, the ends' slope on longer ones)
     steering     |r_k| <= c0_k + c1_k v_k, r_k = v_k (L + K v_k^2) kappa'_k + 2 K v_k kappa_k a_k
                  (nodes 1..n: the steady-state steering rate, L wheelbase, K understeer
                  gradient; c0 + c1 v a line below the car's rate limit over speed; two rows,
                  r - c1 v <= c0 and r + c1 v >= -c0; +-inf: no row)
     objective    sum_k 2 h_k / (v_k + v_{k+1})                            (travel time)
 
-Everything route-, OPM-, car- and state-dependent enters as parameters (h, kappa, w,
-kappa', L, K) or as bounds, so one built solver serves every route and preference of that size.
+Everything route-, OPM-, car- and state-dependent enters as parameters (h, kappa, kj0,
+kj1, w, kappa', L, K) or as bounds, so one built solver serves every route and preference of
+that size.
 
 No rclpy; casadi only.
 """
@@ -91,7 +94,10 @@ class Template:
         r + c1 v)."""
         order = ROW_KINDS
         if INTERLEAVE:
-            return np.column_stack([np.broadcast_to(rows[k], (self.n,)) for k in order]).ravel()
+            out = np.empty((self.n, len(order)))
+            for j, k in enumerate(order):
+                out[:, j] = rows[k]
+            return out.ravel()
         return np.concatenate([np.broadcast_to(rows[k], (self.n,)) for k in order])
 
     @property
@@ -105,6 +111,8 @@ def build(n: int, ipopt_options: dict) -> Template:
     a = ca.SX.sym("a", n + 1)
     h = ca.SX.sym("h", n)
     kap = ca.SX.sym("kappa", n + 1)
+    kj0 = ca.SX.sym("kappa_jy0", n)    # the curvature the j_y row takes at segment ends
+    kj1 = ca.SX.sym("kappa_jy1", n)
     w = ca.SX.sym("w", n)
     dkap = ca.SX.sym("dkappa", n + 1)
     c1 = ca.SX.sym("c1", n)            # slope of the steering-rate limit's line (nodes 1..n)
@@ -116,10 +124,11 @@ def build(n: int, ipopt_options: dict) -> Template:
     # j_x = v da/ds is largest where v is: the larger end, or inside if v peaks there
     bmx = _smooth_max(_smooth_max(b[:-1], b[1:]), bmid)
     jx = da / h * ca.sqrt(bmx + SMOOTH_MAX_EPS ** 2)
-    # j_y = d(a_y)/dt over each segment, a_y = v^2 kappa, dt = 2 h / (v_k + v_k+1): exactly
-    # what a finite difference of the output measures on one-sample segments
-    ay = b * kap
-    jy = (ay[1:] - ay[:-1]) * (v[:-1] + v[1:]) / (2.0 * h)
+    # j_y = d(a_y)/dt over each segment, a_y = v^2 kappa, dt = 2 h / (v_k + v_k+1): the
+    # finite difference of v^2 kappa with kappa at the ends kj0, kj1 = kbar -+ h dk / 2, i.e.
+    # v (2 a kbar + v^2 dk) with the segment's mean v, a, v^2 and the mean curvature kbar;
+    # with dk the ends' slope it is exactly the difference one measures on the output
+    jy = (b[1:] * kj1 - b[:-1] * kj0) * (v[:-1] + v[1:]) / (2.0 * h)
     mid = bmid * w
     # steady-state steering rate d(delta)/dt, delta = (L + K v^2) kappa (node 0 is the fixed
     # start state: no row)
@@ -134,7 +143,7 @@ def build(n: int, ipopt_options: dict) -> Template:
     else:
         X = ca.vertcat(v, a)
         G = ca.vertcat(eq, jx, jy, mid, sp, sn)
-    nlp = {"x": X, "p": ca.vertcat(h, kap, w, dkap, c1, car), "f": f, "g": G}
+    nlp = {"x": X, "p": ca.vertcat(h, kap, kj0, kj1, w, dkap, c1, car), "f": f, "g": G}
     opts = {"print_time": False, "error_on_fail": False, "verbose_init": False}
     opts.update({f"ipopt.{k}": val for k, val in ipopt_options.items()})
     solver = ca.nlpsol(f"opm_velocity_{n}", "ipopt", nlp, opts)

@@ -54,6 +54,9 @@ RELAX_HALF_WIDTH = 6.0
 RELAX_GROWTH = 1.5
 #: spacing (m) of the dense samples the two-sided deviation is measured on
 DEVIATION_STEP = 0.25
+#: the continuous curvature (Route.curvature_fine) is tabulated this many times per sample
+#: spacing, from the arc-length splines' derivatives
+FINE_PER_SAMPLE = 8
 
 
 # -- reading --------------------------------------------------------------------------------
@@ -370,6 +373,9 @@ class Route:
     _lim_s: np.ndarray | None = None   # speed limit steps: start s of each stretch
     _lim_v: np.ndarray | None = None
     _sig: np.ndarray | None = None     # arc length on the smoothed polyline of each sample
+    #: (s, kappa + 1j dkappa/ds) of the continuous path every spacing / FINE_PER_SAMPLE m,
+    #: built on first use (curvature_fine)
+    _fine: tuple | None = field(default=None, repr=False, compare=False)
 
     # -- construction -----------------------------------------------------------------------
     @classmethod
@@ -589,6 +595,43 @@ class Route:
         heading = np.unwrap(np.arctan2(self._ys(q[1:-1], 1), self._xs(q[1:-1], 1)))
         return {"s": s, "x": xi, "y": yi, "heading": heading, "curvature": k,
                 "speed_limit": self.limit_at(s)}
+
+    def curvature_continuous(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Curvature (1/m) and its derivative over s (1/m^2) of the continuous path (the
+        arc-length splines x(s), y(s) that sample() follows), from their first three
+        derivatives (wrapped if closed). Between the samples the curvature peaks and changes
+        faster than the samples' own (Menger) curvature and its differences show."""
+        s = np.asarray(s, dtype=float)
+        q = np.mod(s, self.length) if self.closed else s
+        x1, y1 = self._xs(q, 1), self._ys(q, 1)
+        x2, y2 = self._xs(q, 2), self._ys(q, 2)
+        x3, y3 = self._xs(q, 3), self._ys(q, 3)
+        sp2 = x1 * x1 + y1 * y1
+        num = x1 * y2 - y1 * x2
+        den = sp2 ** 1.5
+        kappa = num / den
+        # d(kappa)/du, divided by |r'| for d/ds (u is nearly arc length: |r'| ~ 1)
+        dnum = x1 * y3 - y1 * x3
+        dden = 3.0 * np.sqrt(sp2) * (x1 * x2 + y1 * y2)
+        dkappa = (dnum * den - num * dden) / (den * den) / np.sqrt(sp2)
+        return kappa, dkappa
+
+    def curvature_fine(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """curvature_continuous() at arc lengths s, linearly interpolated from a table every
+        spacing / FINE_PER_SAMPLE m (built once per route: evaluating the splines costs
+        ~0.5 microseconds a point, the table lookup a few nanoseconds)."""
+        if self._fine is None:
+            n = max(int(math.ceil(self.length / self.spacing * FINE_PER_SAMPLE)), 2)
+            sf = np.linspace(0.0, self.length, n + 1)
+            kf, dkf = self.curvature_continuous(sf)
+            # kept on this object (one table for both: kappa + 1j dkappa)
+            object.__setattr__(self, "_fine", (sf, kf + 1j * dkf))
+        sf, table = self._fine
+        s = np.asarray(s, dtype=float)
+        if self.closed:
+            s = np.mod(s, self.length)     # the table spans [0, length], both ends alike
+        both = np.interp(s, sf, table)
+        return both.real, both.imag
 
     def deviation_from(self, px: np.ndarray, py: np.ndarray, closed: bool | None = None,
                        step: float = 0.25) -> float:

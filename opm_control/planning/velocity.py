@@ -23,7 +23,7 @@ import numpy as np
 from ..opm import OPM, OPMError
 from . import check
 from .errors import PlanningError
-from .grid import forward_backward, place_nodes, refine_to
+from .grid import forward_backward, place_nodes, ramp_cap, refine_to
 from .nlp import Template, TemplateCache
 from .route import Route
 from .vehicle_limits import SteeringLimits
@@ -98,6 +98,17 @@ class PlannerConfig:
         the benches pass ``default_steering_limits()`` (or the node's margins).
     steering_zone: share of the steering-rate limit above which the upper bound of the rate
         (from the speed envelope) puts one-sample NLP segments and active rows there.
+    curvature_sub: points per output step at which the route's continuous curvature and its
+        derivative are evaluated (Route.curvature_fine); the j_y and steering-rate rows and
+        the node placement take the largest magnitude near each sample and on each segment
+        (docs/planner.md, "Between the samples"). 1: the samples' own values only (the
+        planner before; its 1 m plans were 0.5-1.3 % faster than the 4x finer reference on
+        the real roads' tight corners, and up to 9.5 % over the steering rate between the
+        samples).
+    ramp_parts: where a_x must turn at the jerk limit (the speed envelope's a_x kinks), NLP
+        segments are at most 1 / ramp_parts of a full a_x swing's length (grid.ramp_cap);
+        0: no such bound (the planner before: up to 32 m segments between corners, 0.3-1.3 %
+        slower than the reference there).
     """
     ds: float = 1.0
     rest_refine: int = 4
@@ -131,6 +142,8 @@ class PlannerConfig:
     verify_tolerance_pct: float = 1.0
     steering: SteeringLimits | None = None
     steering_zone: float = 0.85
+    curvature_sub: int = 8
+    ramp_parts: int = 4
 
     def validate(self) -> None:
         for name in ("ds", "v_max", "h_max", "accuracy", "overlap_factor", "tol",
@@ -269,11 +282,9 @@ def _outside(m: dict, opm: OPM, k: float, v: np.ndarray, limit: np.ndarray) -> n
     return bad
 
 
-def _infeasibility(res, lbx, ubx, lbg, ubg) -> float:
-    """Largest violation of a bound or a row by an NLP result (IPOPT's own tolerance is
-    scaled, so the raw point is checked here)."""
-    x = np.asarray(res["x"]).ravel()
-    g = np.asarray(res["g"]).ravel()
+def _violation(x, g, lbx, ubx, lbg, ubg) -> float:
+    """Largest violation of a bound or a row by an NLP result x with rows g (IPOPT's own
+    tolerance is scaled, so the raw point is checked here)."""
     viol = np.maximum(lbg - g, 0.0) + np.maximum(g - ubg, 0.0)
     xv = np.maximum(lbx - x, 0.0) + np.maximum(x - ubx, 0.0)
     return float(max(viol.max(initial=0.0), xv.max(initial=0.0)))
@@ -303,7 +314,11 @@ class _Problem:
     opm: OPM
     st_c0: np.ndarray | None = None    # steering-rate rows |rate| <= c0 + c1 v (inf: no row)
     st_c1: np.ndarray | None = None
-    st_dk: np.ndarray | None = None    # dkappa/ds the steering rows use (central, as check.py)
+    st_dk: np.ndarray | None = None    # dkappa/ds the steering rows use (dkappa_pk)
+    kappa_pk: np.ndarray | None = None   # largest |kappa| of the path near each sample (signed)
+    dkappa_pk: np.ndarray | None = None  # largest |dkappa/ds| near each sample (signed)
+    dkappa_step: np.ndarray | None = None  # largest |dkappa/ds| on each step (signed)
+    h_cap: np.ndarray | None = None    # longest NLP segment at each sample (grid.ramp_cap)
     st_zone: np.ndarray | None = None  # samples where the rate may come near its limit
 
 
@@ -543,6 +558,10 @@ class VelocityPlanner:
         if abs(kappa[-2]) > abs(kappa[-1]):
             kappa[-1] = kappa[-2]
         dk = np.gradient(kappa, s)
+        # the continuous path's curvature peaks and changes faster between the samples than
+        # the samples show: the curvature-dependent rows take the largest |kappa|, |kappa'|
+        # near each sample and on each step (_curvature_peaks)
+        k_pk, dk_pk, dk_step = self._curvature_peaks(route, s, kappa, dk)
         m = 1.0 - cfg.margin
         mj = 1.0 - max(cfg.margin, cfg.jerk_margin)
         lim = {"a_hi": opm.a_x_max * m, "a_lo": opm.a_x_min * m, "ay": opm.a_y_max * m,
@@ -609,15 +628,60 @@ class VelocityPlanner:
         v_safe = forward_backward(s - s[0], np.maximum(vmax, 0.0), 1e9, 0.6 * lim["a_lo"],
                                   None, v_end)
         self._body_frame_headroom(kappa, dk, v_env, lim, jx_arr, jy_bound)
-        dk_st = dk
-        st_c0, st_c1, st_zone = self._steering_bounds(kappa, dk_st, vmax, v_env, a_lo, a_hi,
-                                                      transition_end)
-        return _Problem(s=s, geo=geo, kappa=kappa, dkappa=dk, limit=limit, vmax=vmax,
+        dk_st = dk_pk
+        st_c0, st_c1, st_zone, v_st = self._steering_bounds(k_pk, dk_st, vmax, v_env, a_lo,
+                                                            a_hi, transition_end)
+        # where a_x must turn: the kinks of an envelope that also knows the speeds at which
+        # the lateral jerk or the steering rate alone would bind (at constant speed, v^3
+        # |kappa'| = j_y and the rate's own bound; an estimate, not a bound: it only places
+        # nodes)
+        v_jy = np.cbrt(jy_bound / np.maximum(np.abs(dk_pk), 1e-12))
+        v_turn = forward_backward(s - s[0], np.maximum(np.minimum(vmax, np.minimum(v_jy, v_st)),
+                                                       0.0), lim["a_hi"], lim["a_lo"], v0, v_end)
+        h_cap = ramp_cap(s, v_turn, lim["a_lo"], lim["a_hi"], lim["jx"], cfg.ramp_parts)
+        return _Problem(s=s, geo=geo, kappa=kappa, dkappa=dk, kappa_pk=k_pk, dkappa_pk=dk_pk,
+                        dkappa_step=dk_step, h_cap=h_cap, limit=limit, vmax=vmax,
                         a_lo=a_lo, a_hi=a_hi, jy_bound=jy_bound, jx_arr=jx_arr, ay_arr=ay_arr,
                         lim=lim, spacing=spacing,
                         v_safe=v_safe, v_env=v_env, transition_end=transition_end,
                         outside=tuple(outside), opm=opm, st_c0=st_c0, st_c1=st_c1,
                         st_zone=st_zone, st_dk=dk_st)
+
+    def _curvature_peaks(self, route: Route, s, kappa, dk):
+        """The path between the samples (docs/planner.md, "Between the samples"): per
+        sample, the curvature and dkappa/ds of largest magnitude (signed) on the continuous
+        path within half a step of it (the stretch the sample stands for), and per step the
+        dkappa/ds of largest magnitude on it; never smaller in magnitude than the samples'
+        own kappa, dk and (kappa_i+1 - kappa_i) / step. From Route.curvature_fine at
+        curvature_sub points per step; curvature_sub <= 1: the samples' own values."""
+        sub = int(self.config.curvature_sub)
+        step_dk = np.diff(kappa) / np.diff(s)
+        if sub <= 1 or len(s) < 2:
+            return kappa, dk, step_dk
+        sub += sub % 2               # even: the step's middle is a point
+        frac = np.arange(sub + 1)[:, None] / sub
+        sf = s[None, :-1] + frac * np.diff(s)[None, :]        # (sub + 1, steps)
+        kf, dkf = route.curvature_fine(sf)
+
+        def peak(vals):
+            hi, lo = vals.max(axis=0), vals.min(axis=0)
+            return np.where(hi >= -lo, hi, lo)
+
+        def larger(a, b):
+            return np.where(np.abs(a) >= np.abs(b), a, b)
+
+        half = sub // 2
+        n = len(s)
+        k_pk, dk_pk = kappa.copy(), dk.copy()
+        for vals, out in ((kf, k_pk), (dkf, dk_pk)):
+            right = peak(vals[:half + 1])        # sample i's half of step i
+            left = peak(vals[half:])             # sample i+1's half of step i
+            near = np.empty(n)
+            near[:-1] = right
+            near[-1] = left[-1]
+            near[1:-1] = larger(near[1:-1], left[:-1])
+            out[:] = larger(out, near)
+        return k_pk, dk_pk, larger(step_dk, peak(dkf))
 
     def _rest_head(self, fine: float, L: float, a_max: float, j_max: float) -> np.ndarray:
         """Sample positions (m from the rest end) over the first L m of a start from rest (a
@@ -681,11 +745,12 @@ class VelocityPlanner:
         capped by the speed envelope. A table that is not convex gets c1 = 0 and c0 its
         minimum over [0, v_ub], v_ub the envelope (conservative, exact only at v_ub). Rows
         where even the envelope's rate stays below steering_zone of the limit at v_ub are
-        left out (+-inf); they get one-sample NLP segments where they are kept."""
+        left out (+-inf); they get one-sample NLP segments where they are kept. Returns c0,
+        c1, the zone and the speed at which the rate alone binds there (inf elsewhere)."""
         st = self.config.steering
         n = len(kappa)
         if st is None:
-            return np.full(n, np.inf), np.zeros(n), np.zeros(n, bool)
+            return np.full(n, np.inf), np.zeros(n), np.zeros(n, bool), np.full(n, np.inf)
         v_ub = np.maximum(v_env, 0.0).copy()
         if transition_end > 0:
             te = transition_end + 1
@@ -720,11 +785,13 @@ class VelocityPlanner:
             for bp in st.rate_speed:     # the table's minimum on [0, v_ub]
                 r = np.where(bp < v_ub, np.minimum(r, st.max_rate(bp)), r)
             c0, c1 = r, np.zeros(n)
+            v_est = v_ub
         zone = env(v_ub) >= self.config.steering_zone * st.max_rate(v_ub)
         if transition_end > 0:
             # a declared transition (exempt from the OPM check) has no steering rows
             zone[: transition_end + 1] = False
-        return np.where(zone, c0 * m, np.inf), np.where(zone, c1 * m, 0.0), zone
+        return (np.where(zone, c0 * m, np.inf), np.where(zone, c1 * m, 0.0), zone,
+                np.where(zone, v_est, np.inf))
 
     def _transition(self, s, kappa, dk, vmax, a_lo, a_hi, jy_bound, lim, v0, a0, jy0) -> int:
         """Relax the bounds along the fastest jerk-limited return to the OPM (braking if the
@@ -807,12 +874,13 @@ class VelocityPlanner:
         a_abs = float(max(np.max(prob.a_hi), -np.min(prob.a_lo)))
         if prob.st_zone is not None and prob.st_zone.any():
             force = force | prob.st_zone
-        nodes = place_nodes(prob.kappa[sel], prob.dkappa[sel], prob.v_env[sel],
+        nodes = place_nodes(prob.kappa[sel], prob.dkappa_pk[sel], prob.v_env[sel],
                             prob.limit[sel], lim["ay"], lim["jy"], a_abs, lim["a_hi"],
                             prob.spacing, cfg.h_max, cfg.accuracy,
                             fine_until=max(prob.transition_end - lo, 0),
                             force=force[sel], a_weight=cfg.jerk_zone_accel,
-                            ay_span=cfg.a_y_span, j_x=lim["jx"], bulge_tol=4 * cfg.margin)
+                            ay_span=cfg.a_y_span, j_x=lim["jx"], bulge_tol=4 * cfg.margin,
+                            kappa_peak=prob.kappa_pk[sel], h_cap=prob.h_cap[sel])
         return nodes + lo
 
     def _solve(self, prob: _Problem, v0: float, a0: float, end: str):
@@ -832,9 +900,7 @@ class VelocityPlanner:
                  "status": "", "window_status": [], "refinements": 0}
         sizes = sorted(cfg.sizes)
         W = cfg.window
-        v_top = float(np.max(prob.vmax))
-        stop_dist = v_top ** 2 / (2 * -lim["a_lo"]) + v_top * (-lim["a_lo"]) / lim["jx"]
-        overlap = cfg.overlap_factor * stop_dist + cfg.min_overlap
+        overlap = self._overlap(prob, None)
         out_v: list[float] = []
         out_a: list[float] = []
         out_nodes: list[int] = []
@@ -860,7 +926,10 @@ class VelocityPlanner:
                 if final:
                     c = len(win) - 1
                 else:
-                    cands = np.flatnonzero(prob.s[win] <= prob.s[win[-1]] - overlap)
+                    # commit up to the stopping distance from this window's own top speed
+                    # before its end (the end bound cannot reach further back)
+                    cands = np.flatnonzero(prob.s[win] <= prob.s[win[-1]]
+                                           - self._overlap(prob, win))
                     c = int(cands[-1]) if len(cands) else 0
                     c = min(max(c, W // 4), W - 1)
                 bad = self._exceeded(prob, win, v, a, c, final)
@@ -890,6 +959,23 @@ class VelocityPlanner:
             start = int(win[c])
         return (np.array(out_v), np.array(out_a), np.array(out_nodes, dtype=int),
                 self._finish(stats))
+
+    def _overlap(self, prob: _Problem, win) -> float:
+        """How far before a window's end its solution may be changed by the end's bound:
+        overlap_factor times the stopping distance (jerk-limited) from the highest speed the
+        plan can have in the window (win None: on the whole plan), plus min_overlap. The
+        speed is the envelope's (an upper bound of the plan's), the node bound where a
+        transition relaxes it."""
+        cfg, lim = self.config, prob.lim
+        idx = slice(None) if win is None else win
+        v_top = float(np.max(prob.v_env[idx]))
+        if prob.transition_end > 0:
+            sel = np.arange(len(prob.s))[idx]
+            sel = sel[sel <= prob.transition_end]
+            if len(sel):
+                v_top = max(v_top, float(np.max(prob.vmax[sel])))
+        stop_dist = v_top ** 2 / (2 * -lim["a_lo"]) + v_top * (-lim["a_lo"]) / lim["jx"]
+        return cfg.overlap_factor * stop_dist + cfg.min_overlap
 
     def _exceeded(self, prob: _Problem, win, v, a, c: int, final: bool) -> np.ndarray:
         """Samples (global mask) of win[0]..win[c] where the output, measured independently
@@ -977,7 +1063,17 @@ class VelocityPlanner:
         w = 1.0 / np.maximum(v_mid_bound, 1e-3) ** 2
         st = self.config.steering
         car = ([st.wheelbase, st.understeer_gradient] if st is not None else [0.0, 0.0])
-        p = np.concatenate([h, kap, w, prob.st_dk[win], prob.st_c1[win[1:]], car])
+        # the j_y row on a one-step segment: v (2 a kappa + v^2 kappa') with the segment's
+        # mean v, a, v^2, kappa and the steepest kappa' of the path on it (an estimate of the
+        # largest j_y there, not a bound), as the curvature it takes at the ends; on longer
+        # segments (where the grid found the jerk well below its limit) the ends' own
+        # curvature (the finite difference: kappa' there would meet the whole segment's v^2)
+        one = np.diff(win) == 1
+        kbar = 0.5 * (kap[1:] + kap[:-1])
+        dk_seg = np.where(one, prob.dkappa_step[win[:-1]], np.diff(kap) / h)
+        kj0, kj1 = kbar - 0.5 * h * dk_seg, kbar + 0.5 * h * dk_seg
+        p = np.concatenate([h, prob.kappa_pk[win], kj0, kj1, w, prob.st_dk[win],
+                            prob.st_c1[win[1:]], car])
         # node bounds: speed limit as the min over the adjacent segments' interiors
         vmax_n = prob.vmax[win].copy()
         left = np.concatenate([[np.inf], lim_inner])
@@ -999,7 +1095,11 @@ class VelocityPlanner:
         stb = prob.st_c0[win[1:]]
         lbg = tpl.pack_rows(eq=0.0, jx=-jxb, jy=-jyb, mid=-np.inf, sp=-np.inf, sn=-stb)
         ubg = tpl.pack_rows(eq=0.0, jx=jxb, jy=jyb, mid=1.0, sp=stb, sn=np.inf)
-        wkey = (n, s[win].tobytes(), float(v_start), float(a_start), end)
+        # the start state to 1e-6: a window's start is the previous window's solution, which
+        # a warm solve confirms only to IPOPT's tolerance (an a_x of 0.5988000087 on its bound
+        # 0.5988 came back as 0.5988 and the next window of the next plan was solved cold);
+        # the warm start is checked like any solve, so a start that close is safe
+        wkey = (n, s[win].tobytes(), round(float(v_start), 6), round(float(a_start), 6), end)
         known = self._memory["windows"].get(wkey)
         res = None
         t0 = time.perf_counter()
@@ -1012,8 +1112,9 @@ class VelocityPlanner:
             st = warm.stats()
             stats["warm_iterations"] = (stats.get("warm_iterations", 0)
                                         + int(st.get("iter_count", 0)))
-            if (str(st.get("return_status")) in _OK_STATUS
-                    and _infeasibility(res, lbx, ubx, lbg, ubg) <= 1e-3):
+            x = np.asarray(res["x"]).ravel()
+            infeasible = _violation(x, np.asarray(res["g"]).ravel(), lbx, ubx, lbg, ubg)
+            if str(st.get("return_status")) in _OK_STATUS and infeasible <= 1e-3:
                 stats["warm"] = stats.get("warm", 0) + 1
             else:
                 res = None      # not confirmed: solve it cold
@@ -1022,24 +1123,27 @@ class VelocityPlanner:
                                        (uv, ua)))
             res = tpl.solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
             st = tpl.solver.stats()
+            x = np.asarray(res["x"]).ravel()
+            infeasible = None
         stats["nlp_time"] += time.perf_counter() - t0
         status = str(st.get("return_status", "unknown"))
         stats["iterations"] += int(st.get("iter_count", 0))
         stats["solves"] = stats.get("solves", 0) + 1
         stats["window_status"].append(status)
-        x = np.asarray(res["x"]).ravel()
         if status not in _OK_STATUS or not np.all(np.isfinite(x)):
             raise PlanningError(f"the velocity NLP failed ({status}) on the window "
                                 f"{s[win[0]]:.0f}-{s[win[-1]]:.0f} m; the limits may be "
                                 f"impossible to meet from this state", "solver")
         # independent feasibility of the raw solution (IPOPT's own tolerance is scaled)
-        infeasible = _infeasibility(res, lbx, ubx, lbg, ubg)
+        if infeasible is None:
+            infeasible = _violation(x, np.asarray(res["g"]).ravel(), lbx, ubx, lbg, ubg)
         if infeasible > 1e-3:
             raise PlanningError(f"the velocity NLP returned an infeasible point (violation "
                                 f"{infeasible:.2g}) on "
                                 f"{s[win[0]]:.0f}-{s[win[-1]]:.0f} m", "solver")
-        self._collect[wkey] = (x, np.asarray(res["lam_x"]).ravel(),
-                               np.asarray(res["lam_g"]).ravel())
+        # kept as casadi's own matrices: the warm start takes them back as they are (a
+        # conversion to numpy and back costs ~0.1 ms a vector)
+        self._collect[wkey] = (res["x"], res["lam_x"], res["lam_g"])
         v = np.clip(tpl.v(x), 0.0, None)
         v[0] = v_start
         a = tpl.a(x).copy()
