@@ -10,19 +10,20 @@ s, so v^2 is exactly quadratic in s (d(v^2)/ds = 2 a_x):
     speed, a_y   0 <= v_k <= v_max_k = min(limit, sqrt(a_y / |kappa_k|))  (bounds)
     mid-segment  v^2(h_k / 2) * w_k <= 1,  w_k = max(|kappa_mid| / a_y, 1 / limit^2)
     j_x          |a_{k+1} - a_k| / h_k * max v on the segment <= j_x    (j_x = v da_x/ds)
-    j_y          |v_{k+1}^2 kj1_k - v_k^2 kj0_k| / dt_k <= j_y,
-                 dt_k = 2 h_k / (v_k + v_{k+1}), kj0, kj1 = kbar_k -+ h_k dk_k / 2
-                 (kbar the ends' mean curvature, dk the path's steepest dkappa/ds on a
-                 one-step segment, the ends' slope on longer ones)
+    j_y          |v (2 a kappa + v^2 kappa')| <= j_y at the nodes 1..n (kappa, kappa' the
+                 path's there) and at one point p inside each segment (place f_k in
+                 0..1: where the path's kappa' is steepest, else the middle; kappa_p,
+                 kappa'_p the path's there) with the plan's own a_p = a_k + f_k da_k,
+                 v_p^2 = v_k^2 + h_k f_k (2 a_k + f_k da_k), da_k = a_{k+1} - a_k
     steering     |r_k| <= c0_k + c1_k v_k, r_k = v_k (L + K v_k^2) kappa'_k + 2 K v_k kappa_k a_k
                  (nodes 1..n: the steady-state steering rate, L wheelbase, K understeer
                  gradient; c0 + c1 v a line below the car's rate limit over speed; two rows,
                  r - c1 v <= c0 and r + c1 v >= -c0; +-inf: no row)
     objective    sum_k 2 h_k / (v_k + v_{k+1})                            (travel time)
 
-Everything route-, OPM-, car- and state-dependent enters as parameters (h, kappa, kj0,
-kj1, w, kappa', L, K) or as bounds, so one built solver serves every route and preference of
-that size.
+Everything route-, OPM-, car- and state-dependent enters as parameters (h, kappa, the j_y
+rows' kappa, kappa' and f, w, kappa', L, K) or as bounds, so one built solver serves every
+route and preference of that size.
 
 No rclpy; casadi only.
 """
@@ -38,8 +39,9 @@ import numpy as np
 #: smoothing of max(v_k, v_{k+1}) in the j_x row (m/s)
 SMOOTH_MAX_EPS = 1e-4
 INTERLEAVE = True
-#: the constraint rows per segment k, in this order (st: the steering rate at node k + 1)
-ROW_KINDS = ("eq", "jx", "jy", "mid", "sp", "sn")
+#: the constraint rows per segment k, in this order (jyn: j_y at node k + 1; sp, sn: the
+#: steering rate at node k + 1)
+ROW_KINDS = ("eq", "jx", "jy", "jyn", "mid", "sp", "sn")
 
 
 #: smoothing of the max of two v^2 (>= 0) in the j_x row: relative, plus an absolute floor
@@ -90,8 +92,8 @@ class Template:
 
     def pack_rows(self, **rows: np.ndarray) -> np.ndarray:
         """Row vector (lbg/ubg) from per-kind arrays eq, jx, jy, mid (each length n: per
-        segment) and sp, sn (length n: the steering rate at nodes 1..n, r - c1 v and
-        r + c1 v)."""
+        segment), jyn (j_y at nodes 1..n) and sp, sn (length n: the steering rate at nodes
+        1..n, r - c1 v and r + c1 v)."""
         order = ROW_KINDS
         if INTERLEAVE:
             out = np.empty((self.n, len(order)))
@@ -111,8 +113,11 @@ def build(n: int, ipopt_options: dict) -> Template:
     a = ca.SX.sym("a", n + 1)
     h = ca.SX.sym("h", n)
     kap = ca.SX.sym("kappa", n + 1)
-    kj0 = ca.SX.sym("kappa_jy0", n)    # the curvature the j_y row takes at segment ends
-    kj1 = ca.SX.sym("kappa_jy1", n)
+    jnk = ca.SX.sym("jy_node_kappa", n)    # the path's kappa, kappa' at nodes 1..n
+    jnd = ca.SX.sym("jy_node_dkappa", n)
+    jf = ca.SX.sym("jy_place", n)      # the j_y row's point: its place on the segment (0..1),
+    jk = ca.SX.sym("jy_kappa", n)      # the path's curvature and dkappa/ds there
+    jd = ca.SX.sym("jy_dkappa", n)
     w = ca.SX.sym("w", n)
     dkap = ca.SX.sym("dkappa", n + 1)
     c1 = ca.SX.sym("c1", n)            # slope of the steering-rate limit's line (nodes 1..n)
@@ -124,11 +129,15 @@ def build(n: int, ipopt_options: dict) -> Template:
     # j_x = v da/ds is largest where v is: the larger end, or inside if v peaks there
     bmx = _smooth_max(_smooth_max(b[:-1], b[1:]), bmid)
     jx = da / h * ca.sqrt(bmx + SMOOTH_MAX_EPS ** 2)
-    # j_y = d(a_y)/dt over each segment, a_y = v^2 kappa, dt = 2 h / (v_k + v_k+1): the
-    # finite difference of v^2 kappa with kappa at the ends kj0, kj1 = kbar -+ h dk / 2, i.e.
-    # v (2 a kbar + v^2 dk) with the segment's mean v, a, v^2 and the mean curvature kbar;
-    # with dk the ends' slope it is exactly the difference one measures on the output
-    jy = (b[1:] * kj1 - b[:-1] * kj0) * (v[:-1] + v[1:]) / (2.0 * h)
+    # j_y = d(a_y)/dt = v (2 a_x kappa + v^2 kappa') at one point of each segment (place jf,
+    # the path's kappa jk, kappa' jd there) with the plan's own a_x (linear on the segment)
+    # and v^2 there (quadratic: v^2(sigma) = v_k^2 + 2 a_k sigma + (a_k+1 - a_k) sigma^2 / h)
+    ap = a[:-1] + jf * da
+    bp = b[:-1] + h * jf * (2.0 * a[:-1] + jf * da)
+    vp = ca.sqrt(_smooth_max(bp, 0.0) + SMOOTH_MAX_EPS ** 2)
+    jy = vp * (2.0 * ap * jk + bp * jd)
+    # and at the nodes 1..n (node 0 is the fixed start state)
+    jyn = v[1:] * (2.0 * a[1:] * jnk + b[1:] * jnd)
     mid = bmid * w
     # steady-state steering rate d(delta)/dt, delta = (L + K v^2) kappa (node 0 is the fixed
     # start state: no row)
@@ -139,11 +148,11 @@ def build(n: int, ipopt_options: dict) -> Template:
     f = ca.sum1(2.0 * h / (v[:-1] + v[1:] + 1e-9))
     if INTERLEAVE:
         X = ca.reshape(ca.horzcat(v, a).T, -1, 1)
-        G = ca.reshape(ca.horzcat(eq, jx, jy, mid, sp, sn).T, -1, 1)
+        G = ca.reshape(ca.horzcat(eq, jx, jy, jyn, mid, sp, sn).T, -1, 1)
     else:
         X = ca.vertcat(v, a)
-        G = ca.vertcat(eq, jx, jy, mid, sp, sn)
-    nlp = {"x": X, "p": ca.vertcat(h, kap, kj0, kj1, w, dkap, c1, car), "f": f, "g": G}
+        G = ca.vertcat(eq, jx, jy, jyn, mid, sp, sn)
+    nlp = {"x": X, "p": ca.vertcat(h, kap, jnk, jnd, jf, jk, jd, w, dkap, c1, car), "f": f, "g": G}
     opts = {"print_time": False, "error_on_fail": False, "verbose_init": False}
     opts.update({f"ipopt.{k}": val for k, val in ipopt_options.items()})
     solver = ca.nlpsol(f"opm_velocity_{n}", "ipopt", nlp, opts)

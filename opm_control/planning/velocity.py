@@ -99,9 +99,10 @@ class PlannerConfig:
     steering_zone: share of the steering-rate limit above which the upper bound of the rate
         (from the speed envelope) puts one-sample NLP segments and active rows there.
     curvature_sub: points per output step at which the route's continuous curvature and its
-        derivative are evaluated (Route.curvature_fine); the j_y and steering-rate rows and
-        the node placement take the largest magnitude near each sample and on each segment
-        (docs/planner.md, "Between the samples"). 1: the samples' own values only (the
+        derivative are evaluated (Route.curvature_fine); the steering-rate rows and the node
+        placement take the largest magnitude near each sample, the j_y rows the path's values
+        at the nodes and at each segment's point of steepest kappa' (docs/planner.md,
+        "Between the samples"). 1: the samples' own values only (the
         planner before; its 1 m plans were 0.5-1.3 % faster than the 4x finer reference on
         the real roads' tight corners, and up to 9.5 % over the steering rate between the
         samples).
@@ -317,7 +318,11 @@ class _Problem:
     st_dk: np.ndarray | None = None    # dkappa/ds the steering rows use (dkappa_pk)
     kappa_pk: np.ndarray | None = None   # largest |kappa| of the path near each sample (signed)
     dkappa_pk: np.ndarray | None = None  # largest |dkappa/ds| near each sample (signed)
-    dkappa_step: np.ndarray | None = None  # largest |dkappa/ds| on each step (signed)
+    #: the j_y rows' points (_curvature_peaks): the path's kappa, dkappa/ds at each sample
+    #: (2, samples), and one point inside each step: its place (0..1), kappa, dkappa/ds
+    #: (3, steps)
+    jy_point: tuple | None = None
+    jy_base: np.ndarray | None = None  # jy_bound before the body-frame headroom
     h_cap: np.ndarray | None = None    # longest NLP segment at each sample (grid.ramp_cap)
     st_zone: np.ndarray | None = None  # samples where the rate may come near its limit
 
@@ -559,9 +564,9 @@ class VelocityPlanner:
             kappa[-1] = kappa[-2]
         dk = np.gradient(kappa, s)
         # the continuous path's curvature peaks and changes faster between the samples than
-        # the samples show: the curvature-dependent rows take the largest |kappa|, |kappa'|
-        # near each sample and on each step (_curvature_peaks)
-        k_pk, dk_pk, dk_step = self._curvature_peaks(route, s, kappa, dk)
+        # the samples show: the steering rows take the largest |kappa|, |kappa'| near each
+        # sample, the j_y rows the path's own values at their points (_curvature_peaks)
+        k_pk, dk_pk, jy_point = self._curvature_peaks(route, s, kappa, dk)
         m = 1.0 - cfg.margin
         mj = 1.0 - max(cfg.margin, cfg.jerk_margin)
         lim = {"a_hi": opm.a_x_max * m, "a_lo": opm.a_x_min * m, "ay": opm.a_y_max * m,
@@ -627,6 +632,7 @@ class VelocityPlanner:
         # speed from which the rest of the route can still be driven with some jerk room
         v_safe = forward_backward(s - s[0], np.maximum(vmax, 0.0), 1e9, 0.6 * lim["a_lo"],
                                   None, v_end)
+        jy_base = jy_bound.copy()
         self._body_frame_headroom(kappa, dk, v_env, lim, jx_arr, jy_bound)
         dk_st = dk_pk
         st_c0, st_c1, st_zone, v_st = self._steering_bounds(k_pk, dk_st, vmax, v_env, a_lo,
@@ -640,24 +646,28 @@ class VelocityPlanner:
                                                        0.0), lim["a_hi"], lim["a_lo"], v0, v_end)
         h_cap = ramp_cap(s, v_turn, lim["a_lo"], lim["a_hi"], lim["jx"], cfg.ramp_parts)
         return _Problem(s=s, geo=geo, kappa=kappa, dkappa=dk, kappa_pk=k_pk, dkappa_pk=dk_pk,
-                        dkappa_step=dk_step, h_cap=h_cap, limit=limit, vmax=vmax,
+                        jy_point=jy_point, h_cap=h_cap, limit=limit, vmax=vmax,
                         a_lo=a_lo, a_hi=a_hi, jy_bound=jy_bound, jx_arr=jx_arr, ay_arr=ay_arr,
                         lim=lim, spacing=spacing,
                         v_safe=v_safe, v_env=v_env, transition_end=transition_end,
                         outside=tuple(outside), opm=opm, st_c0=st_c0, st_c1=st_c1,
-                        st_zone=st_zone, st_dk=dk_st)
+                        st_zone=st_zone, st_dk=dk_st, jy_base=jy_base)
 
     def _curvature_peaks(self, route: Route, s, kappa, dk):
         """The path between the samples (docs/planner.md, "Between the samples"): per
         sample, the curvature and dkappa/ds of largest magnitude (signed) on the continuous
-        path within half a step of it (the stretch the sample stands for), and per step the
-        dkappa/ds of largest magnitude on it; never smaller in magnitude than the samples'
-        own kappa, dk and (kappa_i+1 - kappa_i) / step. From Route.curvature_fine at
-        curvature_sub points per step; curvature_sub <= 1: the samples' own values."""
+        path within half a step of it (the stretch the sample stands for), never smaller in
+        magnitude than the samples' own kappa, dk; and the j_y rows' points (_Problem.jy_point):
+        the path's kappa, dkappa/ds at each sample, and per step the point of steepest
+        dkappa/ds inside it (the middle if the steepest is an end; the samples' own
+        (kappa_i+1 - kappa_i) / step at the middle where that is steeper). From
+        Route.curvature_fine at curvature_sub points per step; curvature_sub <= 1: the
+        samples' own values."""
         sub = int(self.config.curvature_sub)
         step_dk = np.diff(kappa) / np.diff(s)
         if sub <= 1 or len(s) < 2:
-            return kappa, dk, step_dk
+            pt = np.stack([np.full(len(step_dk), 0.5), 0.5 * (kappa[1:] + kappa[:-1]), step_dk])
+            return kappa, dk, (np.stack([kappa, dk]), pt)
         sub += sub % 2               # even: the step's middle is a point
         frac = np.arange(sub + 1)[:, None] / sub
         sf = s[None, :-1] + frac * np.diff(s)[None, :]        # (sub + 1, steps)
@@ -681,7 +691,19 @@ class VelocityPlanner:
             near[-1] = left[-1]
             near[1:-1] = larger(near[1:-1], left[:-1])
             out[:] = larger(out, near)
-        return k_pk, dk_pk, larger(step_dk, peak(dkf))
+        # the j_y rows' points: the samples (the path's own kappa, kappa' there) and one
+        # inside each step: where the path's kappa' is steepest if that is inside the step,
+        # else its middle; the samples' own difference (at the middle, with their mean
+        # curvature) where that is the steeper
+        node = np.stack([np.append(kf[0], kf[-1, -1]), np.append(dkf[0], dkf[-1, -1])])
+        cols = np.arange(dkf.shape[1])
+        i = np.argmax(np.abs(dkf), axis=0)
+        i = np.where((i == 0) | (i == sub), half, i)
+        pt = np.stack([i / sub, kf[i, cols], dkf[i, cols]])
+        fd = np.abs(step_dk) > np.abs(pt[2])
+        pt[:, fd] = np.stack([np.full(fd.sum(), 0.5), 0.5 * (kappa[1:] + kappa[:-1])[fd],
+                              step_dk[fd]])
+        return k_pk, dk_pk, (node, pt)
 
     def _rest_head(self, fine: float, L: float, a_max: float, j_max: float) -> np.ndarray:
         """Sample positions (m from the rest end) over the first L m of a start from rest (a
@@ -726,11 +748,21 @@ class VelocityPlanner:
         v = np.maximum(np.asarray(v_env, float), 0.0)
         b = np.abs(st.slip_per_curvature(v))
         kk, dd = np.abs(kappa), np.abs(dk)
-        a_t = max(lim["a_hi"], -lim["a_lo"])
         d_jx = 2.0 * b * v ** 3 * kk * dd
-        d_jy = b * v * a_t * dd
         jx_arr[:] = np.maximum(jx_arr - d_jx, BODY_FLOOR * jx_arr)
-        jy_bound[:] = np.maximum(jy_bound - d_jy, BODY_FLOOR * jy_bound)
+        jy_bound[:] = self._body_jy(jy_bound, v_env, dk, lim)
+
+    def _body_jy(self, jy_bound, v_env, dk, lim):
+        """The j_y bound less the body frame's extra lateral jerk |b(v)| v |a_t| |dkappa/ds|
+        (_body_frame_headroom), at points with the envelope's speed v_env and the path's
+        dkappa/ds dk there; down to BODY_FLOOR of the bound."""
+        st = self.config.steering
+        if st is None or st.cg_to_rear <= 0.0:
+            return np.asarray(jy_bound, float)
+        v = np.maximum(np.asarray(v_env, float), 0.0)
+        a_t = max(lim["a_hi"], -lim["a_lo"])
+        d_jy = np.abs(st.slip_per_curvature(v)) * v * a_t * np.abs(dk)
+        return np.maximum(jy_bound - d_jy, BODY_FLOOR * jy_bound)
 
     def _steering_bounds(self, kappa, dk, vmax, v_env, a_lo, a_hi, transition_end):
         """The steering-rate rows' bounds at each sample: |rate| <= c0 + c1 v, and where the
@@ -1033,6 +1065,30 @@ class VelocityPlanner:
         stats["status"] = st[0] if len(set(st)) == 1 else ",".join(sorted(set(st)))
         return stats
 
+    def _jy_points(self, prob: _Problem, win: np.ndarray):
+        """The j_y rows of win: at its nodes 1..n the path's kappa, dkappa/ds and the j_y
+        bound there; per NLP segment one point inside it (the steps' points, prob.jy_point;
+        on a longer segment the one of steepest kappa'): its place (0..1 of the segment),
+        kappa, dkappa/ds and the bound there. The bounds: the body frame's headroom
+        (_body_jy) with the path's dkappa/ds at the row's own point, from the bound before
+        it (interpolated between the samples) and the envelope's speed there."""
+        node, pt = prob.jy_point
+        s = prob.s
+        lo, hi = win[:-1], win[1:]
+        steps = lo.copy()
+        for k in np.flatnonzero(hi - lo > 1):       # longer segments: their steepest step
+            steps[k] = lo[k] + int(np.argmax(np.abs(pt[2, lo[k]:hi[k]])))
+        f = pt[0, steps]
+
+        def at(arr):
+            return arr[steps] + f * (arr[steps + 1] - arr[steps])
+
+        base, lim = prob.jy_base, prob.lim
+        b_node = self._body_jy(base[hi], prob.v_env[hi], node[1, hi], lim)
+        b_pt = self._body_jy(at(base), at(prob.v_env), pt[2, steps], lim)
+        place = (s[steps] + f * (s[steps + 1] - s[steps]) - s[lo]) / (s[hi] - s[lo])
+        return node[0, hi], node[1, hi], b_node, place, pt[1, steps], pt[2, steps], b_pt
+
     def _solve_window(self, prob: _Problem, win: np.ndarray, v_start: float, a_start: float,
                       end: str, stats: dict, guess) -> tuple[np.ndarray, np.ndarray]:
         n = len(win) - 1
@@ -1063,16 +1119,11 @@ class VelocityPlanner:
         w = 1.0 / np.maximum(v_mid_bound, 1e-3) ** 2
         st = self.config.steering
         car = ([st.wheelbase, st.understeer_gradient] if st is not None else [0.0, 0.0])
-        # the j_y row on a one-step segment: v (2 a kappa + v^2 kappa') with the segment's
-        # mean v, a, v^2, kappa and the steepest kappa' of the path on it (an estimate of the
-        # largest j_y there, not a bound), as the curvature it takes at the ends; on longer
-        # segments (where the grid found the jerk well below its limit) the ends' own
-        # curvature (the finite difference: kappa' there would meet the whole segment's v^2)
-        one = np.diff(win) == 1
-        kbar = 0.5 * (kap[1:] + kap[:-1])
-        dk_seg = np.where(one, prob.dkappa_step[win[:-1]], np.diff(kap) / h)
-        kj0, kj1 = kbar - 0.5 * h * dk_seg, kbar + 0.5 * h * dk_seg
-        p = np.concatenate([h, prob.kappa_pk[win], kj0, kj1, w, prob.st_dk[win],
+        # the j_y rows: at the nodes 1..n (the path's kappa, kappa' there) and at one point
+        # inside each segment (where the path's kappa' is steepest, or the middle) with the
+        # plan's own v^2, a_x there (quadratic, linear on the segment)
+        jnk, jnd, jynb, jf, jk, jd, jyb_pt = self._jy_points(prob, win)
+        p = np.concatenate([h, prob.kappa_pk[win], jnk, jnd, jf, jk, jd, w, prob.st_dk[win],
                             prob.st_c1[win[1:]], car])
         # node bounds: speed limit as the min over the adjacent segments' interiors
         vmax_n = prob.vmax[win].copy()
@@ -1090,11 +1141,11 @@ class VelocityPlanner:
         elif end == "window":
             uv[n] = min(uv[n], max(prob.v_safe[win[-1]], 0.0))
         lbx, ubx = tpl.pack(lv, la), tpl.pack(uv, ua)
-        jyb = np.maximum(prob.jy_bound[win[:-1]], prob.jy_bound[win[1:]])
         jxb = np.maximum(prob.jx_arr[win[:-1]], prob.jx_arr[win[1:]])
         stb = prob.st_c0[win[1:]]
-        lbg = tpl.pack_rows(eq=0.0, jx=-jxb, jy=-jyb, mid=-np.inf, sp=-np.inf, sn=-stb)
-        ubg = tpl.pack_rows(eq=0.0, jx=jxb, jy=jyb, mid=1.0, sp=stb, sn=np.inf)
+        lbg = tpl.pack_rows(eq=0.0, jx=-jxb, jy=-jyb_pt, jyn=-jynb, mid=-np.inf, sp=-np.inf,
+                            sn=-stb)
+        ubg = tpl.pack_rows(eq=0.0, jx=jxb, jy=jyb_pt, jyn=jynb, mid=1.0, sp=stb, sn=np.inf)
         # the start state to 1e-6: a window's start is the previous window's solution, which
         # a warm solve confirms only to IPOPT's tolerance (an a_x of 0.5988000087 on its bound
         # 0.5988 came back as 0.5988 and the next window of the next plan was solved cold);
