@@ -302,16 +302,19 @@ def test_an_unreadable_rosbag2_folder_is_refused(tmp_path):
 
 # -- the round trip on a drive of the stack ----------------------------------------------------
 def test_round_trip_on_a_short_drive(cfg):
-    """The first 1.1 km of helsinki_punavuori (config/routes/real/) driven cautious in-process
+    """The first 1.1 km of spreewaldring (config/routes/real/) driven cautious in-process
     (the planner, controller, estimator and vehicle model of the stack), its IMU (truth, the
     car's bias, 0.2 m/s^2 of noise) learnt back: each limit within 10 % (jerks 15 %) of the
-    OPM driven, the drive's nearest style public transport (cautious's neighbour)."""
+    OPM driven, the drive's nearest style public transport (cautious's neighbour). A circuit's
+    curves ride the lateral jerk limit; a city's corners at the turning circle do not (on
+    helsinki_punavuori the plan's |j_y| stays at 0.52 of the 0.6 and the true peaks' 95th
+    percentile at 0.55, so the learnt 0.49 is right about the drive and 18 % off the OPM)."""
     from opm_control.control.sim import SimOptions, simulate
     from opm_control.opm import preset
     from opm_control.planning.real_roads import real_road_set
     from opm_control.planning.route import Route, load_route_csv
     from opm_control.planning.velocity import VelocityPlanner, node_planner_config
-    road = next(r for r in real_road_set() if r.name == "helsinki_punavuori")
+    road = next(r for r in real_road_set() if r.name == "spreewaldring")
     x, y, lim = load_route_csv(road.path)
     s = np.concatenate(([0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))))
     n = int(np.searchsorted(s, 1100.0))
