@@ -191,6 +191,14 @@ def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
+def _node_default(node: str, name: str):
+    """A node's parameter as config/params.yaml sets it."""
+    import yaml
+    from opm_control.paths import config_path
+    doc = yaml.safe_load(config_path("params.yaml").read_text(encoding="utf-8"))
+    return doc[node]["ros__parameters"][name]
+
+
 def _domain(base: int, i: int) -> int:
     """The DDS domain of drive i: distinct for every drive of the run, within 1..100."""
     return 1 + (base - 1 + i) % 100
@@ -208,7 +216,7 @@ def _worker_init() -> None:
 
 def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True,
           domain_id: int | None = None, record: Path | None = None,
-          pedal_feedback: bool = False) -> dict:
+          pedal_feedback: bool | None = None) -> dict:
     """One run; a drive that never left the start (a stop or a disengagement before the car
     moved: see the report of the attempt) is tried again, up to retries times, and every
     failed attempt is listed in the run's failed_attempts. record: the drive's figures
@@ -227,8 +235,8 @@ def drive(spec: dict, work: Path, log, retries: int, sim_time: bool = True,
     node_params = dict(NODE_PARAMS)
     if mismatch is not None:
         node_params["mock_vehicle"] = mismatch_node_params(mismatch)
-    if pedal_feedback:
-        node_params["controller"] = {"use_pedal_feedback": "true"}
+    if pedal_feedback is not None:     # else the node's default (config/params.yaml)
+        node_params["controller"] = {"use_pedal_feedback": "true" if pedal_feedback else "false"}
     failed: list[str] = []
     for attempt in range(retries + 1):
         try:
@@ -487,10 +495,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="N CPU-bound busy loops beside the drives for the whole bench "
                          "(issue 18: 'with one CPU-bound process beside it'); their CPU "
                          "seconds are in the output's \"load\"")
-    ap.add_argument("--pedal-feedback", action="store_true",
-                    help="the controller with use_pedal_feedback (the car's pedal positions "
-                         "to its estimator and its longitudinal law: the map offset and the "
-                         "pedals' lags are learnt only from them)")
+    ap.add_argument("--pedal-feedback", action=argparse.BooleanOptionalAction, default=None,
+                    help="the controller with (or, --no-pedal-feedback, without) "
+                         "use_pedal_feedback: the car's pedal positions to its estimator and "
+                         "its longitudinal law, from which alone the map offset and the "
+                         "pedals' lags are learnt (default: the node's, config/params.yaml)")
     ap.add_argument("--retries", type=int, default=1,
                     help="times a drive that never left the start is tried again (default 1)")
     args = ap.parse_args(argv)
@@ -537,7 +546,8 @@ def main(argv: list[str] | None = None) -> int:
     judged = args.real_roads or args.mismatch
     if args.json:
         doc = {"runs": out, "wall_s": round(time.monotonic() - t0, 1), "work_dir": str(work),
-               "pedal_feedback": args.pedal_feedback}
+               "pedal_feedback": (args.pedal_feedback if args.pedal_feedback is not None
+                                  else _node_default("controller", "use_pedal_feedback"))}
         if load_figures is not None:
             doc["load"] = load_figures
         print(json.dumps(clean(doc), indent=1, default=str))
