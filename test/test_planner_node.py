@@ -207,4 +207,6 @@ def test_plan_replan_and_bad_path(procs, client, tmp_path):
     fourth = trajectory_arrays(traj.last())
     assert fourth["x"][-1] == pytest.approx(xs[-1], abs=1.0)
     assert np.all(np.abs(fourth["y"]) < 1e-6)
-    assert fourth["v"].max() <= 6.0 + 1e-3 and fourth["v"].max() > 5.0
+    # within the planner tests' 0.5 % (test_planning_velocity.TOL, as in the issue): a plan
+    # stitched at another instant has been measured at 6.0014 m/s, 0.023 % over
+    assert fourth["v"].max() <= 6.0 * 1.005 and fourth["v"].max() > 5.0
