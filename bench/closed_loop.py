@@ -94,6 +94,7 @@ from opm_control.tools.closed_loop import (TIMING_KEYS, TRUTH_CSV, DriveError,  
 from opm_control.tools.report import (PAPER_INSIDE_PCT, PAPER_LATERAL_M,  # noqa: E402
                                       clean, run_record)
 from opm_control.planning.errors import PlanningError  # noqa: E402
+from opm_control.ros.params import defaults  # noqa: E402
 from opm_control.vehicle.mismatch import Mismatch  # noqa: E402
 
 EXTRA = ("outcome", "figures", "mcap", "time_base", "preset", "imu_noise", "mass_factor",
@@ -189,14 +190,6 @@ def runs(args, work: Path) -> list[dict]:
 
 def _log(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
-
-
-def _node_default(node: str, name: str):
-    """A node's parameter as config/params.yaml sets it."""
-    import yaml
-    from opm_control.paths import config_path
-    doc = yaml.safe_load(config_path("params.yaml").read_text(encoding="utf-8"))
-    return doc[node]["ros__parameters"][name]
 
 
 def _domain(base: int, i: int) -> int:
@@ -547,7 +540,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         doc = {"runs": out, "wall_s": round(time.monotonic() - t0, 1), "work_dir": str(work),
                "pedal_feedback": (args.pedal_feedback if args.pedal_feedback is not None
-                                  else _node_default("controller", "use_pedal_feedback"))}
+                                  else defaults("controller")["use_pedal_feedback"])}
         if load_figures is not None:
             doc["load"] = load_figures
         print(json.dumps(clean(doc), indent=1, default=str))
