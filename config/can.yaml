@@ -147,9 +147,15 @@ safety:
   max_step_dt_s: 0.02                  # s
   # A throttle or brake request above this counts as "requested" for the both-pedals rule.
   pedal_epsilon: 0.001                 # fraction 0..1
-  # Acceleration requests (and the acceleration the pedals imply at the current speed)
-  # must lie within [OPM a_x_min - margin, OPM a_x_max + margin].
+  # Acceleration requests (and the acceleration the pedals imply at the current speed, on
+  # vehicle.yaml's map) must lie within [(1 + brake_load_allowance) OPM a_x_min - margin,
+  # OPM a_x_max + margin]. The brake side allows for a car heavier than the map's (load,
+  # passengers): the same brake decelerates it 1/(1 + allowance) as much, and a bound
+  # without it withholds braking a stop needs (a car 20 % heavier, aggressive: -2.33 m/s^2
+  # where the stop needs -2.5; it came to rest 2.7 m past its end). The throttle side needs
+  # none: a heavier car accelerates less than the map says, not more.
   accel_margin_mps2: 0.3               # m/s^2
+  brake_load_allowance: 0.25           # fraction of a_x_min
   # A tighter OPM (a change while engaged) replaces the more lenient of the old and the new
   # this long after it arrived; a looser one applies at once. At least the planner's replan
   # lookahead (at most 4 s) plus its transition to the new limits (-2.5 -> -0.9 m/s^2 at

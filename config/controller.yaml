@@ -36,14 +36,16 @@ controller:
   # last stretch the new OPM's governors would clip) this much plan time behind the car;
   # then the new OPM (docs/controller.md, "Change of OPM").
   opm_transition_margin_s: 0.5     # s
-  # The safety layer's rule 4 (config/can.yaml safety: accel_margin_mps2, standstill_speed_mps,
-  # opm_change_hold_s; keep them equal): the bridge reduces a pedal whose implied acceleration
-  # (nominal map, at the current speed) lies outside its OPM +- the margin; after a change
+  # The safety layer's rule 4 (config/can.yaml safety: accel_margin_mps2, brake_load_allowance,
+  # standstill_speed_mps, opm_change_hold_s; keep them equal, test_can_safety checks): the
+  # bridge reduces a pedal whose implied acceleration (nominal map, at the current speed)
+  # lies outside [(1 + allowance) a_x_min - margin, a_x_max + margin] of its OPM; after a change
   # while engaged its OPM is the more lenient of the old and the new for the hold, then the
   # new one. The controller keeps its commands inside (0.01 less), so the layer never clips
   # them behind the back of the controller's pedal model (a transition longer than the
   # hold). 0: off.
   safety_accel_margin_mps2: 0.3    # m/s^2
+  safety_brake_load_allowance: 0.25  # fraction of a_x_min
   safety_standstill_speed_mps: 0.1 # m/s, below it the brake side is not checked
   safety_opm_change_hold_s: 10.0   # s
 

@@ -178,7 +178,7 @@ def test_throttle_implying_more_than_opm_plus_margin_is_reduced(name, speed):
 @pytest.mark.parametrize("name", ["cautious", "normal", "aggressive"])
 def test_brake_implying_more_than_opm_decel_plus_margin_is_reduced(name):
     opm = preset(name)
-    lo = opm.a_x_min - CFG.accel_margin_mps2
+    lo = (1.0 + CFG.brake_load_allowance) * opm.a_x_min - CFG.accel_margin_mps2
     f = fb(speed=15.0)
     at = PMAP.pedals_for_accel(lo + 1e-6, 15.0)[1]
     s = engaged(opm, f)
@@ -189,9 +189,37 @@ def test_brake_implying_more_than_opm_decel_plus_margin_is_reduced(name):
     assert PMAP.accel_for_pedals(0.0, out.brake, 15.0) == pytest.approx(lo, abs=1e-6)
 
 
+@pytest.mark.parametrize("name", ["normal", "aggressive", "extremely_aggressive"])
+def test_the_brake_a_car_20_percent_heavier_needs_passes(name):
+    """Rule 4 judges the pedals on vehicle.yaml's map: a car 20 % heavier than it (load)
+    needs 1.2 times the map's deceleration from the brake to brake at a_x_min; the layer
+    lets it through (it withheld it with the margin alone, and the car stopped past its end),
+    while a full brake is still reduced."""
+    opm = preset(name)
+    need = 1.2 * opm.a_x_min - 0.2 * PMAP.accel_for_pedals(0.0, 0.0, 15.0)
+    brk = PMAP.pedals_for_accel(need, 15.0)[1]
+    assert PMAP.accel_for_pedals(0.0, brk, 15.0) < opm.a_x_min - CFG.accel_margin_mps2
+    s = engaged(opm, fb(speed=15.0))
+    out = s.step(cmd(DT, brake=brk), fb(speed=15.0), DT)
+    assert out.brake == pytest.approx(brk) and Violation.ACCEL_LIMIT not in out.violations
+    out = s.step(cmd(2 * DT, brake=1.0), fb(speed=15.0), 2 * DT)
+    assert Violation.ACCEL_LIMIT in out.violations and out.brake < 1.0
+
+
+def test_the_controllers_copy_of_rule_4_is_the_layers():
+    """config/controller.yaml mirrors can.yaml's rule 4 so that its commands stay inside."""
+    from opm_control.control.config import ControllerConfig
+    c = ControllerConfig.load()
+    assert c.safety_accel_margin == CFG.accel_margin_mps2
+    assert c.safety_brake_load_allowance == CFG.brake_load_allowance
+    assert c.safety_standstill_speed == CFG.standstill_speed_mps
+    assert c.safety_opm_hold == CFG.opm_change_hold_s
+
+
 def test_accel_request_is_clipped_to_opm_plus_margin():
     s = engaged()
-    lo, hi = OPM_N.a_x_min - CFG.accel_margin_mps2, OPM_N.a_x_max + CFG.accel_margin_mps2
+    lo = (1.0 + CFG.brake_load_allowance) * OPM_N.a_x_min - CFG.accel_margin_mps2
+    hi = OPM_N.a_x_max + CFG.accel_margin_mps2
     out = s.step(cmd(DT, accel=hi), fb(), DT)
     assert out.accel == pytest.approx(hi) and Violation.ACCEL_LIMIT not in out.violations
     out = s.step(cmd(2 * DT, accel=hi + 0.01), fb(), 2 * DT)
@@ -229,7 +257,8 @@ def test_a_tighter_opm_while_engaged_takes_over_after_the_hold():
     assert Violation.ACCEL_LIMIT in out.violations
     assert s.opm == preset("cautious") and s.opm_pending is None
     assert PMAP.accel_for_pedals(0.0, out.brake, 10.0) == pytest.approx(
-        preset("cautious").a_x_min - CFG.accel_margin_mps2, abs=1e-6)
+        (1.0 + CFG.brake_load_allowance) * preset("cautious").a_x_min
+        - CFG.accel_margin_mps2, abs=1e-6)
 
 
 def test_a_looser_opm_applies_at_once_and_a_change_back_ends_the_hold():

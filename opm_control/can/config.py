@@ -69,6 +69,7 @@ class SafetyConfig:
     max_step_dt_s: float
     pedal_epsilon: float
     accel_margin_mps2: float
+    brake_load_allowance: float
     opm_change_hold_s: float
     command_timeout_s: float
     driver_torque_override_nm: float
@@ -201,6 +202,7 @@ def _safety(doc: Mapping[str, Any]) -> SafetyConfig:
         max_step_dt_s=_num(doc, "max_step_dt_s", w, positive=True),
         pedal_epsilon=_num(doc, "pedal_epsilon", w, nonneg=True),
         accel_margin_mps2=_num(doc, "accel_margin_mps2", w, nonneg=True),
+        brake_load_allowance=_num(doc, "brake_load_allowance", w, nonneg=True),
         opm_change_hold_s=_num(doc, "opm_change_hold_s", w, nonneg=True),
         command_timeout_s=_num(doc, "command_timeout_s", w, positive=True),
         driver_torque_override_nm=_num(doc, "driver_torque_override_nm", w, positive=True),

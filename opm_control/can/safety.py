@@ -45,6 +45,13 @@ from .config import SafetyConfig
 from .records import LongitudinalCommand, SteeringCommand
 
 
+def rule4_bounds(opm: OPM, margin: float, brake_load_allowance: float) -> tuple[float, float]:
+    """Rule 4's (lowest, highest) acceleration, judged on the nominal car's map:
+    [(1 + brake_load_allowance) a_x_min - margin, a_x_max + margin] (config/can.yaml). The brake
+    side allows for a heavier car than the map's, which the same brake decelerates less."""
+    return ((1.0 + brake_load_allowance) * opm.a_x_min - margin, opm.a_x_max + margin)
+
+
 class PedalMap(Protocol):
     """Steady-state longitudinal map of the vehicle (opm_control.vehicle.LongitudinalMap)."""
 
@@ -202,8 +209,7 @@ class SafetyLayer:
 
     @property
     def accel_bounds(self) -> tuple[float, float]:
-        m = self.cfg.accel_margin_mps2
-        return (self.opm.a_x_min - m, self.opm.a_x_max + m)
+        return rule4_bounds(self.opm, self.cfg.accel_margin_mps2, self.cfg.brake_load_allowance)
 
     @property
     def stop_target(self) -> tuple[float, float]:

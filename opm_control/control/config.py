@@ -46,6 +46,7 @@ class ControllerConfig:
     opm_transition_margin_s: float = 0.5  # s of plan time after the new plan's transition
                                           # before a changed OPM replaces the lenient one
     safety_accel_margin: float = 0.3      # m/s^2: can.yaml's accel_margin_mps2 (rule 4)
+    safety_brake_load_allowance: float = 0.25  # can.yaml's brake_load_allowance (rule 4)
     safety_standstill_speed: float = 0.1  # m/s: can.yaml's standstill_speed_mps
     safety_opm_hold: float = 10.0         # s: can.yaml's opm_change_hold_s
     lateral: LateralConfig = field(default_factory=LateralConfig)
@@ -241,6 +242,8 @@ class ControllerConfig:
                                          nonneg=True),
             safety_accel_margin=_num(top, "safety_accel_margin_mps2", "controller",
                                      nonneg=True),
+            safety_brake_load_allowance=_num(top, "safety_brake_load_allowance", "controller",
+                                             nonneg=True),
             safety_standstill_speed=_num(top, "safety_standstill_speed_mps", "controller",
                                          nonneg=True),
             safety_opm_hold=_num(top, "safety_opm_change_hold_s", "controller", nonneg=True),

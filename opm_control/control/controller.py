@@ -18,6 +18,7 @@ from enum import Enum
 
 import numpy as np
 
+from ..can.safety import rule4_bounds
 from ..vehicle.model import LongitudinalMap
 from ..vehicle.params import VehicleParams
 from .config import ControllerConfig
@@ -302,8 +303,8 @@ class Controller:
 
     def _keep_to_safety_layer(self, out: ControlOutput, est: StateEstimate, t: float) -> None:
         """The safety layer's rule 4 (opm_control/can/safety.py): the acceleration the pedals
-        imply at the current speed (the nominal car's map) within [a_x_min - margin,
-        a_x_max + margin] of the OPM it has (safety_layer_opm: after a change, the lenient
+        imply at the current speed (the nominal car's map) within [(1 + brake_load_allowance)
+        a_x_min - margin, a_x_max + margin] (can.safety.rule4_bounds) of the OPM it has (safety_layer_opm: after a change, the lenient
         one for its hold, then the newest, whatever the plan's transition). The command is
         kept inside (by safety_accel_margin_mps2 less 0.01), so that the layer never clips it
         and the controller's model of the pedal positions stays what the car does: clipped
@@ -314,8 +315,7 @@ class Controller:
         opm = self.safety_layer_opm(t)
         if m <= 0.0 or opm is None or (out.throttle <= 0.0 and out.brake <= 0.0):
             return
-        m = max(m - 0.01, 0.0)
-        lo, hi = opm.a_x_min - m, opm.a_x_max + m
+        lo, hi = rule4_bounds(opm, max(m - 0.01, 0.0), self.cfg.safety_brake_load_allowance)
         v = max(est.speed, 0.0)
         implied = self.map.accel_for_pedals(out.throttle, out.brake, v)
         if implied > hi and out.throttle > 0.0:

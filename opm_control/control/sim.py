@@ -22,6 +22,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..can.safety import rule4_bounds
 from ..opm import OPM, compliance
 from ..vehicle.mismatch import Mismatch, PoseBias
 from ..vehicle.model import ActuatorCommand, VehicleModel
@@ -150,7 +151,7 @@ def _safety_rule4(ctl, thr: float, brk: float, v: float, margin: float,
     if opm is None:
         return thr, brk
     lmap = ctl.map
-    lo, hi = opm.a_x_min - margin, opm.a_x_max + margin
+    lo, hi = rule4_bounds(opm, margin, ctl.cfg.safety_brake_load_allowance)
     v = max(v, 0.0)
     implied = lmap.accel_for_pedals(thr, brk, v)
     if implied > hi + 1e-9 and thr > 0.0:
