@@ -35,6 +35,13 @@ planner:
     # block): 0.04 left the tight turns at 98.6-99.3 % jerk compliance (aggressive, road_test);
     # 0.08 gives 99.6 %, for 0.6 % more travel time (PlannerConfig's own default: 0.04).
     jerk_margin: 0.08
+    # The stop at the route's end brakes at most this share of the OPM's deceleration; the
+    # rest is the controller's, to bring a car late on the plan (a brake slower than its
+    # model, a heavier car) to rest at the end inside the OPM. In-process, the 2 km rural
+    # road with issue 12's car (aggressive): 1.0 ended 0.3 m past with 97.7 % accel
+    # compliance and a 27.6 m/s^3 jolt, 0.85 at the end with 100 % and 4.0 m/s^3, for 0.3 s
+    # more plan time (PlannerConfig's own default: 1.0).
+    stop_decel_fraction: 0.85
     # What the car can steer (planning/vehicle_limits.py; the wheelbase and understeer from
     # config/vehicle.yaml, the road-wheel angle and rate limits from the safety layer in
     # config/can.yaml). The reference's curvature stays within (1 - turning_margin) of the

@@ -298,6 +298,26 @@ def test_bad_config():
         VelocityPlanner(PlannerConfig(ds=0.0))
     with pytest.raises(PlanningError, match="config"):
         VelocityPlanner(PlannerConfig(margin=0.5))
+    with pytest.raises(PlanningError, match="stop_decel_fraction"):
+        VelocityPlanner(PlannerConfig(stop_decel_fraction=0.3))
+
+
+def test_the_final_stop_keeps_its_reserve_and_nothing_else_does(s_curve):
+    """stop_decel_fraction: the stop at the end brakes at most that share of a_x_min (the
+    rest is the controller's for a late car); the braking before the 30 km/h stretch keeps
+    the whole OPM, and the plan is still within it and at rest at its end."""
+    opm, f = preset("aggressive"), 0.85
+    full = VelocityPlanner(PlannerConfig()).plan(s_curve, opm)
+    kept = VelocityPlanner(PlannerConfig(stop_decel_fraction=f)).plan(s_curve, opm)
+    for p in (full, kept):
+        assert_within(p, opm)
+        assert p.v[-1] == pytest.approx(0.0, abs=1e-6)
+    s, a = np.asarray(kept.s), np.asarray(kept.a_x)
+    last = s[-1] - s < 60.0                      # the final stop from 50 km/h: ~45 m
+    assert np.min(np.asarray(full.a_x)[last]) < f * opm.a_x_min - 0.1   # it did brake harder
+    assert np.min(a[last]) >= f * opm.a_x_min * (1 + 1e-3)
+    assert np.min(a[~last]) == pytest.approx(np.min(np.asarray(full.a_x)[~last]), abs=0.02)
+    assert 0.0 < kept.t[-1] - full.t[-1] < 0.6     # the reserve's cost: a gentler stop
 
 
 # -- API details --------------------------------------------------------------------------------

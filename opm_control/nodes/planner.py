@@ -67,6 +67,9 @@ DESCRIPTIONS = {
     "v_max_kmh": "vehicle speed cap, km/h, on top of the route's speed limits",
     "jerk_margin": "the jerk limits are planned at OPM * (1 - jerk_margin), [0, 0.2): "
                    "headroom for the car's tracking",
+    "stop_decel_fraction": "the stop at the route's end brakes at most this share of the "
+                           "OPM's deceleration, [0.5, 1]: the rest is the controller's, for a "
+                           "car late on the plan",
     "turning_margin": "share of the turning circle's curvature the reference keeps free, "
                       "[0, 1)",
     "steering_rate_margin": "share of the safety layer's steering-rate limit the plan keeps "
@@ -94,7 +97,8 @@ ROUTE_FILE_DESCRIPTION = ("route CSV (x,y[,speed_limit]); relative names are und
                           "(a new route, planned on at once)")
 #: Inclusive ranges of the numeric parameters (ros/params.py descriptor(); docs/nodes.md).
 RANGES = {
-    "v_max_kmh": (1.0, 250.0), "jerk_margin": (0.0, 0.2), "turning_margin": (0.0, 0.9),
+    "v_max_kmh": (1.0, 250.0), "jerk_margin": (0.0, 0.2), "stop_decel_fraction": (0.5, 1.0),
+    "turning_margin": (0.0, 0.9),
     "steering_rate_margin": (0.0, 0.9), "max_corner_deviation_m": (0.0, 20.0),
     "ds": (0.1, 5.0), "state_timeout": (0.01, 10.0), "speed_tolerance": (0.0, 10.0),
     "replan_lookahead_s": (0.0, 4.0),
@@ -143,6 +147,8 @@ class PlannerNode(Node):
         self._planner = VelocityPlanner(PlannerConfig(ds=float(cfg["ds"]),
                                                       v_max=float(cfg["v_max_kmh"]) * KMH,
                                                       jerk_margin=float(cfg["jerk_margin"]),
+                                                      stop_decel_fraction=float(
+                                                          cfg["stop_decel_fraction"]),
                                                       steering=self._steering))
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)

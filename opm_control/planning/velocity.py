@@ -45,6 +45,11 @@ class PlannerConfig:
     """Planner settings (SI units). The defaults are what the benchmark measures.
 
     ds: output resolution (m); also the finest NLP spacing.
+    stop_decel_fraction: a plan that stops at its end brakes there at most this share of the
+        OPM's deceleration (over the last stretch the fastest allowed speed needs to stop at
+        it; _stop_reserve): the rest is the controller's, to bring a car late on the plan to
+        rest at the end inside the OPM. 1: none (the planner's own default); the planner
+        node plans with its stop_decel_fraction parameter (config/params.yaml, 0.85).
     rest_refine, rest_length: when the plan starts at rest (or stops), its first (last)
         rest_length m are sampled rest_refine times finer: a jerk-limited start happens
         within the first metre, which 1 m samples cannot show.
@@ -112,6 +117,7 @@ class PlannerConfig:
         slower than the reference there).
     """
     ds: float = 1.0
+    stop_decel_fraction: float = 1.0
     rest_refine: int = 4
     rest_length: float = 6.0
     rest_grade: bool = False
@@ -158,6 +164,9 @@ class PlannerConfig:
         if not 0 <= self.jerk_margin < 0.2:
             raise PlanningError(f"config: jerk_margin must be in [0, 0.2), got "
                                 f"{self.jerk_margin}", "config")
+        if not 0.5 <= self.stop_decel_fraction <= 1.0:
+            raise PlanningError(f"config: stop_decel_fraction must be in [0.5, 1], got "
+                                f"{self.stop_decel_fraction}", "config")
         if self.window < 16 or (self.sizes and max(self.sizes) > self.window):
             raise PlanningError("config: window must be >= 16 and >= every size", "config")
         if self.steering is not None and not isinstance(self.steering, SteeringLimits):
@@ -594,6 +603,8 @@ class VelocityPlanner:
             outside.append("infeasible_from_state")
         vlat = np.sqrt(ay_arr / np.maximum(np.abs(kappa), 1e-12))
         vmax = np.minimum(limit * m, vlat)
+        if end == "stop" and cfg.stop_decel_fraction < 1.0:
+            self._stop_reserve(s, vmax, a_lo, lim, cfg.stop_decel_fraction)
         # -- the start state against the (unmargined) OPM and the limits
         jy0 = v0 * (2.0 * a0 * kappa[0] + v0 * v0 * dk[0])
         if a0 > opm.a_x_max * (1 + 1e-9):
@@ -763,6 +774,19 @@ class VelocityPlanner:
         a_t = max(lim["a_hi"], -lim["a_lo"])
         d_jy = np.abs(st.slip_per_curvature(v)) * v * a_t * np.abs(dk)
         return np.maximum(jy_bound - d_jy, BODY_FLOOR * jy_bound)
+
+    @staticmethod
+    def _stop_reserve(s, vmax, a_lo, lim, fraction: float) -> None:
+        """The final stop brakes at most ``fraction`` of the OPM's deceleration: a_lo is
+        raised over the last stretch from which the fastest the car may be there (vmax)
+        needs the whole stretch to stop at that deceleration (jerk-limited). The rest of the
+        OPM's deceleration is the controller's, to bring a car late on the plan (a lagging
+        brake, a heavier car) to rest at the end inside the OPM."""
+        dec, jx = -lim["a_lo"] * fraction, lim["jx"]
+        to_end = s[-1] - s
+        need = vmax ** 2 / (2.0 * dec) + vmax * dec / jx
+        reach = float(np.max(np.where(need >= to_end, to_end, 0.0)))
+        a_lo[to_end <= reach] = np.maximum(a_lo[to_end <= reach], lim["a_lo"] * fraction)
 
     def _steering_bounds(self, kappa, dk, vmax, v_env, a_lo, a_hi, transition_end):
         """The steering-rate rows' bounds at each sample: |rate| <= c0 + c1 v, and where the
@@ -1280,9 +1304,10 @@ class VelocityPlanner:
 
 def node_planner_config(**overrides) -> PlannerConfig:
     """The PlannerConfig the planner node plans with, for plans made in-process (benches,
-    tests): config/params.yaml's jerk_margin and the car's steering limits, then
+    tests): config/params.yaml's jerk_margin, stop_decel_fraction and the car's steering limits, then
     ``overrides`` (e.g. v_max)."""
     from .vehicle_limits import planner_parameters, steering_limits
     node = planner_parameters()
     return PlannerConfig(**{"jerk_margin": float(node["jerk_margin"]),
+                            "stop_decel_fraction": float(node["stop_decel_fraction"]),
                             "steering": steering_limits(planner=node), **overrides})
