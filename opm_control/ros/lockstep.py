@@ -299,9 +299,15 @@ class ClockFollower:
         except Exception:          # shutting down
             pass
 
-    def _on_clock(self, msg) -> None:
+    def _on_clock(self, msg, info) -> None:
         t = time_from_msg(msg.clock)
-        if self.history.update(t, time.time()):
+        # the instant the owner published it (DDS's source timestamp, this host's wall clock),
+        # not the instant this thread took it: the owner sends the frames measured at t after
+        # publishing t, and a frame that reached the socket before this callback ran was
+        # stamped with the previous step (every IMU sample 10 ms late, two at the same stamp)
+        src = info.get("source_timestamp", 0) if isinstance(info, dict) else 0
+        wall = src * 1e-9 if src and src > 0 else time.time()
+        if self.history.update(t, wall):
             self._node.get_clock().set_ros_time_override(Time.from_msg(msg.clock))
         self.tick.set()
 
