@@ -240,6 +240,11 @@ estimator:
   # The estimate is used only where its cost is at most this x the cost of no latency: with
   # a timely pose the cost is flat and its minimum a few ms off, which at speed is cm.
   pose_latency_min_gain: 0.8
+  # An estimate below this is not used either: on a timely pose the minimum wanders to 15-19 ms
+  # with the sensors' noise (the cost 0.5-0.8 x that at 0), and compensating it cost up to
+  # 2.5 cm of lateral error on the 177 m turn (in-process, 10 sensor seeds, a 20 ms command
+  # path); a true 30 ms is found at 29-41 ms (0.22-0.54 x), 50 ms at 49-60 ms (0.09-0.29 x).
+  pose_latency_min_s: 0.02
   # The map's gain theta = m_nom / m (a heavier car) is estimated too (random walk).
   estimate_accel_gain: true
   accel_gain_psd: 1.0e-6           # 1/s

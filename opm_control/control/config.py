@@ -199,6 +199,7 @@ class ControllerConfig:
                                               nonneg=True)),
             pose_latency_initial=_num(est, "pose_latency_initial_s", "estimator", nonneg=True),
             pose_latency_min_gain=_num(est, "pose_latency_min_gain", "estimator", positive=True),
+            pose_latency_min=_num(est, "pose_latency_min_s", "estimator", nonneg=True),
             model_aided=bool(est.get("model_aided", True)),
             model_noise=_num(est, "model_accel_noise_mps2", "estimator", positive=True),
             model_offset_psd=_num(est, "model_offset_psd", "estimator", positive=True),

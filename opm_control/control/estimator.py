@@ -118,6 +118,7 @@ class EstimatorConfig:
     pose_latency_initial: float = 0.0   # s, used until then
     pose_latency_min_gain: float = 0.8  # the cost at the estimate must be at most this x the
                                         # cost at no latency, else no latency (a flat cost)
+    pose_latency_min: float = 0.0       # s, a smaller estimate counts as none
 
 
 def _q_chain3(dt: float, q: float) -> np.ndarray:
@@ -406,8 +407,9 @@ class StateEstimator:
             den = J[i - 1] - 2.0 * J[i] + J[i + 1]
             if den > 0:
                 d += 0.5 * c.pose_latency_step * (J[i - 1] - J[i + 1]) / den
-        if J[i] > c.pose_latency_min_gain * J[0]:
-            d = 0.0                 # no latency to speak of: the cost is flat
+        if J[i] > c.pose_latency_min_gain * J[0] or d < c.pose_latency_min:
+            d = 0.0                 # no latency to speak of: the cost is flat, or its minimum
+                                    # no further from 0 than noise takes it on a timely pose
         self.pose_latency = min(max(d, 0.0), c.pose_latency_max)
 
     def _touch(self, t: float) -> None:
