@@ -111,24 +111,27 @@ lateral:                           # two-degree-of-freedom LQR with curvature pr
   # is added to the steady-state angle the law regulates about.
   adapt_understeer: true
   understeer_memory_s: 20.0        # s
-  understeer_min_speed_mps: 4.0    # m/s
+  understeer_min_speed_mps: 2.5    # m/s
   understeer_max_yaw_accel_rad_s2: 1.0    # rad/s^2, more is taken as a glitch
-  understeer_prior_mps2_sq: 10.0   # (m/s^2)^2 of information on dK = 0 (constant pull)
+  understeer_prior_mps2_sq: 3.0    # (m/s^2)^2 of information on dK = 0 (constant pull)
   understeer_range_rad_per_mps2: [-0.004, 0.012]   # dK clamped (K_nom 0.00176)
   # |dK| up to this counts as none: the estimate's bias from transients on the nominal car
   # is ~5e-5, and the gentle feedback turns 1e-4 rad of steady angle into ~5 mm.
-  understeer_dead_band_rad_per_mps2: 0.0003
+  understeer_dead_band_rad_per_mps2: 0.0001
   understeer_j_prior_scale: 0.1    # prior on dJ: this x understeer_prior_mps2_sq
   understeer_j_dead_band_s2: 0.002 # |dJ| up to this counts as none (J_nom 0.024 s^2)
   understeer_j_max_s2: 0.02        # |dJ| clamped
   # Steering lag: the measured angle's response to the command sent, d_delta = a (u - delta)
   # by recursive least squares; the command is pre-compensated, u' = delta + a_nom / a
   # (u - delta), so the actuator follows as the nominal lag (vehicle.yaml's) would.
-  # Off: on the nominal car its estimate's wander (the prior pulls it, the car's lag hides in
-  # the feedback) cost 0.05 points of jerk compliance in a change of OPM at 5 s (96.95 %
-  # against the 97 % its test asks, test_control_opm_change.py); on the mismatched car it
-  # reached 0.127 s of the true 0.15 s. Measured, to be retuned before it is on.
-  adapt_steering_lag: false
+  # On since the understeer estimate compares with the nonlinear single-track angle
+  # (understeer_exact_nominal): before, its wander on the nominal car cost 0.05 points of
+  # jerk compliance in test_control_opm_change.py and it was off. In-process, issue 12's car
+  # (lags x1.5; aggressive): 0.14-0.15 s learnt of the true 0.15 s, the nominal 0.100 s kept
+  # on the car as modelled; with the understeer tuning below, lateral error against the
+  # localization spreewaldring 8.05 -> 4.95 cm, adlershof_lanes 7.28 -> 4.39, the urban
+  # block 8.83 -> 6.42, the car as modelled unchanged (4.66-4.72, 2.67).
+  adapt_steering_lag: true
   steering_lag_memory_s: 10.0      # s
   steering_lag_min_error_deg: 0.1  # deg of u - delta to learn from
   steering_lag_prior_deg_sq: 12.5  # deg^2 of information on the nominal lag

@@ -367,7 +367,8 @@ class LateralController:
         The linear bicycle needs, exactly (small angles, no steady-state assumption: the axle
         forces from a_y and dr/dt, the rear slip from the kinematics),
         delta = L r / v + K a_y + J dr/dt, J = I_z / L (1 / C_f + 1 / C_r); the measured angle
-        minus the nominal model's is regressed on (a_y, dr/dt) for (dK, dJ), both at the
+        minus the nominal car's (its single-track angle without the small-angle kinematics,
+        _nominal_angle) is regressed on (a_y, dr/dt) for (dK, dJ), both at the
         midpoint of two periods, by recursive least squares with exponential memory and a
         constant pull to zero (the prior)."""
         c = self.cfg
@@ -378,11 +379,10 @@ class LateralController:
         dr = (yaw_rate - last[2]) / self.dt
         if vm < c.understeer_min_speed or abs(dr) > c.understeer_max_yaw_accel:
             return
-        p = self.p
-        L = p.wheelbase
-        k_nom = p.mass / L * (p.lr / p.cf - p.lf / p.cr)
-        j_nom = p.yaw_inertia / L * (1.0 / p.cf + 1.0 / p.cr)
-        y = dm - (L * rm / vm + k_nom * aym + j_nom * dr)
+        # against the nonlinear single-track's angle (_nominal_angle), not the small-angle
+        # L r / v + K a_y + J dr/dt, which biased dK by -0.2 .. -1.9e-3 on the nominal car in
+        # tight slow corners
+        y = dm - self._nominal_angle(vm, rm, aym, dr)
         phi = np.array([aym, dr])
         lam = math.exp(-self.dt / c.understeer_memory_s)
         prior = np.diag([c.understeer_prior, c.understeer_prior * c.understeer_j_prior_scale])
@@ -396,6 +396,23 @@ class LateralController:
         dj = float(th[1])
         self.d_yaw_term = math.copysign(max(abs(dj) - c.understeer_j_dead_band, 0.0), dj) \
             if abs(dj) < c.understeer_j_max else math.copysign(c.understeer_j_max, dj)
+
+    def _nominal_angle(self, v: float, r: float, a_y: float, dr: float) -> float:
+        """The nominal single-track's road-wheel angle at speed v, yaw rate r, lateral
+        acceleration a_y and yaw acceleration dr (nonlinear kinematics, linear tyres; the axle
+        forces from a_y and dr, as steady_cornering with a_y = v r there)."""
+        p = self.p
+        L = p.wheelbase
+        fyr = (p.mass * a_y * p.lf - p.yaw_inertia * dr) / L
+        vx, vy = v, 0.0
+        for _ in range(4):
+            vy = p.lr * r - vx * math.tan(fyr / p.cr)
+            vx = v * math.cos(math.atan2(vy, vx))
+        delta = L * r / v
+        for _ in range(3):
+            fyf = (p.mass * a_y * p.lr + p.yaw_inertia * dr) / (L * math.cos(delta))
+            delta = math.atan2(vy + p.lf * r, vx) + fyf / p.cf
+        return delta
 
     def step(self, e_y: float, de_y: float, e_psi: float, de_psi: float, delta: float,
              v: float, kappa: float, w_preview: np.ndarray) -> tuple[float, dict]:
