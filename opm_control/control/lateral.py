@@ -73,23 +73,33 @@ def steady_cornering(p: BicycleParams, v: float, kappa: float, iterations: int =
     """Exact steady state of the nonlinear single-track model (slip angles by atan2, front
     force projected by cos/sin delta, linear tyres) with the CG on a circle of curvature kappa
     at speed v: yaw rate v kappa, no side-slip change."""
-    r = v * kappa
+    if v <= 1e-6:
+        return Cornering(p.lr * kappa, math.atan(p.wheelbase * kappa), 0.0, 0.0, 0.0, 0.0, 0.0)
+    return single_track(p, v, v * kappa, iterations=iterations)
+
+
+def single_track(p: BicycleParams, v: float, r: float, a_y: float | None = None,
+                 dr: float = 0.0, iterations: int = 4) -> Cornering:
+    """The nonlinear single-track model's state (slip angles by atan2, front force projected
+    by cos/sin delta, linear tyres) at speed v (> 0) and yaw rate r, the axle forces from the
+    lateral acceleration a_y and the yaw acceleration dr (a_y None: r v_x, the steady state)."""
     m, L = p.mass, p.wheelbase
+
+    def lateral_force(vx: float) -> float:        # m a_y
+        return m * r * vx if a_y is None else m * a_y
+
     beta = 0.0
     vx, vy = v, 0.0
-    fyr = m * r * v * p.lf / L
+    fyr = 0.0
     for _ in range(iterations):
         vx = v * math.cos(beta)
-        fyr = m * r * vx * p.lf / L
+        fyr = (lateral_force(vx) * p.lf - p.yaw_inertia * dr) / L
         vy = p.lr * r - vx * math.tan(fyr / p.cr)
-        beta = math.atan2(vy, vx) if v > 1e-6 else p.lr * kappa
-    if v <= 1e-6:
-        delta = math.atan(L * kappa)
-        return Cornering(p.lr * kappa, delta, 0.0, 0.0, 0.0, 0.0, 0.0)
+        beta = math.atan2(vy, vx)
     delta = math.atan2(vy + p.lf * r, vx)
-    fyf = m * r * vx * p.lr / L
+    fyf = 0.0
     for _ in range(iterations):
-        fyf = m * r * vx * p.lr / (L * math.cos(delta))
+        fyf = (lateral_force(vx) * p.lr + p.yaw_inertia * dr) / (L * math.cos(delta))
         delta = math.atan2(vy + p.lf * r, vx) + fyf / p.cf
     return Cornering(beta, delta, fyf, fyr, vx, vy, r)
 
@@ -399,20 +409,8 @@ class LateralController:
 
     def _nominal_angle(self, v: float, r: float, a_y: float, dr: float) -> float:
         """The nominal single-track's road-wheel angle at speed v, yaw rate r, lateral
-        acceleration a_y and yaw acceleration dr (nonlinear kinematics, linear tyres; the axle
-        forces from a_y and dr, as steady_cornering with a_y = v r there)."""
-        p = self.p
-        L = p.wheelbase
-        fyr = (p.mass * a_y * p.lf - p.yaw_inertia * dr) / L
-        vx, vy = v, 0.0
-        for _ in range(4):
-            vy = p.lr * r - vx * math.tan(fyr / p.cr)
-            vx = v * math.cos(math.atan2(vy, vx))
-        delta = L * r / v
-        for _ in range(3):
-            fyf = (p.mass * a_y * p.lr + p.yaw_inertia * dr) / (L * math.cos(delta))
-            delta = math.atan2(vy + p.lf * r, vx) + fyf / p.cf
-        return delta
+        acceleration a_y and yaw acceleration dr (single_track)."""
+        return single_track(self.p, v, r, a_y, dr).delta
 
     def step(self, e_y: float, de_y: float, e_psi: float, de_psi: float, delta: float,
              v: float, kappa: float, w_preview: np.ndarray) -> tuple[float, dict]:
